@@ -1,0 +1,467 @@
+"""Configuration: robot, controller, case and run files, loaded into validated dataclasses.
+
+A run file composes the others (by relative path or inline). Every error names the
+file, the dotted key path and the YAML line; all errors of a load are reported at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from .controllers import REGISTRY
+from .estimation import EstimationConfig
+from .schema import (REQUIRED, ConfigError, Ctx, Issue, Vec, _FAIL, build, in_range, load_yaml,
+                     nonneg, positive, spec)
+from .trajectory import ReferenceConfig
+
+# ------------------------------------------------------------------ robot
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str = spec("cdr_sim", doc="python-can interface: cdr_sim, socketcan, socketcand, pcan, ...")
+    channel: str = spec("sim0", doc="python-can channel, e.g. can0, vcan0, or the simulated bus name")
+    bitrate: int = spec(1_000_000, (lambda v: v > 0, "must be > 0"), doc="bit rate [bit/s]")
+    options: dict[str, Any] = spec({}, doc="extra keyword arguments for can.Bus (host, port, ...)")
+    max_load: float = spec(0.8, in_range(0, 1, hi_open=False), doc="refuse configurations above this worst-case load")
+
+
+@dataclass(frozen=True)
+class Cia402Options:
+    rated_torque: float = spec(1.0, positive(), doc="0x6076 rated torque, motor side [N m]")
+    counts_per_rev: int = spec(4096, (lambda v: v > 0, "must be > 0"), doc="position increments per motor revolution")
+    velocity_mapped: bool = spec(False, doc="map 0x606C velocity actual into the TPDO")
+    velocity_units_per_rpm: float = spec(1.0, positive(), doc="0x606C units per motor rpm (vendor dependent)")
+    heartbeat_ms: int = spec(100, (lambda v: v > 0, "must be > 0"), doc="producer heartbeat 0x1017 [ms]")
+
+
+@dataclass(frozen=True)
+class MitOptions:
+    p_max: float = spec(12.5, positive(), doc="position range +-P_MAX [rad, motor side]")
+    v_max: float = spec(50.0, positive(), doc="velocity range +-V_MAX [rad/s]")
+    t_max: float = spec(18.0, positive(), doc="torque range +-T_MAX [N m] (AK80-9: 18)")
+    kp_max: float = spec(500.0, positive(), doc="Kp range 0..KP_MAX")
+    kd_max: float = spec(5.0, positive(), doc="Kd range 0..KD_MAX")
+    host_id: int = spec(0, in_range(0, 0x7FF, False, False), doc="id the replies carry on the bus")
+
+
+@dataclass(frozen=True)
+class OdriveOptions:
+    torque_constant: float = spec(0.0827, positive(), doc="Nm per A (informational; Set_Input_Torque is in N m)")
+    watchdog_timeout: float = spec(0.1, nonneg(), doc="axis watchdog [s], 0 = off")
+    encoder_rate_ms: int = spec(1, (lambda v: v > 0, "must be > 0"), doc="cyclic encoder estimate period [ms]")
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    protocol: Literal["cia402", "mit", "odrive"] = spec(REQUIRED, doc="wire protocol of this joint's drive")
+    node_id: int = spec(REQUIRED, in_range(0, 0x7F, False, False), doc="CANopen node / MIT motor / ODrive node id")
+    gear_ratio: float = spec(1.0, positive(), doc="motor revolutions per joint revolution")
+    direction: Literal[1, -1] = spec(1, doc="+1 or -1: sign between motor and joint")
+    zero_offset: float = spec(0.0, doc="joint angle at motor position 0 [rad]")
+    cia402: Cia402Options = spec(Cia402Options())
+    mit: MitOptions = spec(MitOptions())
+    odrive: OdriveOptions = spec(OdriveOptions())
+
+    def check(self, err) -> None:
+        if self.protocol == "odrive" and self.node_id > 0x3F:
+            err("node_id", f"ODrive node ids are 0..63, got {self.node_id}")
+        if self.protocol == "cia402" and self.node_id < 1:
+            err("node_id", f"CANopen node ids are 1..127, got {self.node_id}")
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    torque: float = spec(REQUIRED, positive(), doc="torque clamp at the joint [N m]")
+    torque_rate: float | None = spec(None, positive(), doc="torque rate limit [N m/s], null = off")
+    position_min_deg: float = spec(-180.0, doc="hard lower position limit [deg]")
+    position_max_deg: float = spec(180.0, doc="hard upper position limit [deg]")
+    soft_margin_deg: float = spec(5.0, nonneg(), doc="references are clamped this far inside the hard limits")
+    velocity_deg_s: float = spec(720.0, positive(), doc="velocity limit [deg/s]")
+    tracking_error_deg: float = spec(30.0, positive(), doc="tracking-error limit [deg]")
+
+    def check(self, err) -> None:
+        if self.position_min_deg + 2 * self.soft_margin_deg >= self.position_max_deg:
+            err("position_max_deg", f"must exceed position_min_deg + 2*soft_margin_deg, got "
+                f"[{self.position_min_deg}, {self.position_max_deg}] with margin {self.soft_margin_deg}")
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    name: str = spec(REQUIRED, doc="joint name")
+    bus: str = spec(REQUIRED, doc="name of a bus under `buses`")
+    driver: DriverConfig = spec(REQUIRED)
+    limits: JointLimits = spec(REQUIRED)
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    inertia: Vec = spec((0.5, 0.2), positive(), doc="I, motor-side inertia (eq 1) [kg m^2]")
+    damping: Vec = spec((0.1, 0.02), nonneg(), doc="Dm, motor damping (eq 1) [N m s/rad]")
+
+
+@dataclass(frozen=True)
+class CableConfig:
+    stiffness: Vec = spec((2e4, 1e4), positive(), doc="KP, cable stiffness (eq 3) [N m/rad]")
+    damping: Vec = spec((50.0, 40.0), nonneg(), doc="KD, cable damping (eq 3) [N m s/rad]")
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    model: Literal["planar_2r", "single"] = spec("planar_2r", doc="rigid-link model (eq 2)")
+    masses: Vec = spec((2.0, 1.0), positive(), doc="link masses [kg]")
+    lengths: Vec = spec((0.4, 0.3), positive(), doc="link lengths [m]")
+    com_fraction: Vec = spec(0.5, in_range(0, 1, hi_open=False), doc="centre of mass at this fraction of the length")
+    inertia: Vec | None = spec(None, positive(), doc="link inertia about the COM; null = uniform rod m l^2/12")
+    gravity: float = spec(9.81, nonneg(), doc="g0 [m/s^2]; 0 for a horizontal plane")
+
+
+@dataclass(frozen=True)
+class FrictionConfig:
+    viscous: Vec = spec((0.5, 0.3), nonneg(), doc="Fv [N m s/rad]")
+    coulomb: Vec = spec((1.0, 0.5), nonneg(), doc="Fc [N m]")
+    velocity_scale: float = spec(0.01, positive(), doc="f = Fv qd + Fc tanh(qd / scale) [rad/s]")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    location: Literal["joint", "motor"] = spec("joint", doc="where the encoder measures position")
+    bits: int | None = spec(None, in_range(1, 32, False, False), doc="encoder counts per revolution = 2^bits; null = ideal")
+    noise_std: Vec = spec(0.0, nonneg(), doc="position noise standard deviation [rad]")
+    delay_periods: int = spec(0, (lambda v: v >= 0, "must be >= 0"), doc="measurement delay [periods]")
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    torque_limit: Vec | None = spec(None, positive(), doc="motor torque saturation [N m]; null = none")
+    quantization: Vec = spec(0.0, nonneg(), doc="torque quantization step [N m]; 0 = ideal")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    motor: MotorConfig = spec(MotorConfig())
+    cable: CableConfig = spec(CableConfig())
+    links: LinksConfig = spec(LinksConfig())
+    friction: FrictionConfig = spec(FrictionConfig())
+    sensor: SensorConfig = spec(SensorConfig())
+    actuator: ActuatorConfig = spec(ActuatorConfig())
+    substeps: int = spec(5, in_range(1, 1000, False, False), doc="RK4 sub-steps per control period")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str = spec(REQUIRED, doc="robot name")
+    joints: tuple[JointConfig, ...] = spec(REQUIRED, doc="one entry per joint, in order")
+    buses: dict[str, BusConfig] = spec({"sim0": BusConfig()}, doc="CAN buses by name")
+    plant: PlantConfig = spec(PlantConfig(), doc="the simulated robot (sim_bus)")
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joints)
+
+    def check(self, err) -> None:
+        seen_names, seen_ids = set(), {}
+        for i, j in enumerate(self.joints):
+            if j.name in seen_names:
+                err(f"joints[{i}].name", f"duplicate joint name {j.name!r}")
+            seen_names.add(j.name)
+            if j.bus not in self.buses:
+                err(f"joints[{i}].bus", f"no bus {j.bus!r} under buses (have: {', '.join(self.buses)})")
+            key = (j.bus, j.driver.protocol, j.driver.node_id)
+            if key in seen_ids:
+                err(f"joints[{i}].driver.node_id",
+                    f"node id {j.driver.node_id} already used by joint {seen_ids[key]!r} on bus {j.bus!r}")
+            seen_ids[key] = j.name
+        if self.plant.links.model == "planar_2r" and self.n_joints != 2:
+            err("plant.links.model", f"planar_2r needs 2 joints, the robot has {self.n_joints}")
+        if self.plant.links.model == "single" and self.n_joints != 1:
+            err("plant.links.model", f"single needs 1 joint, the robot has {self.n_joints}")
+
+
+# ------------------------------------------------------------------ controller
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    type: str
+    gains: Any
+    estimation: EstimationConfig = EstimationConfig()
+    bumpless_time: float = 0.05
+
+
+def build_controller(data: Any, ctx: Ctx) -> Any:
+    if not isinstance(data, dict):
+        ctx.error(f"expected a mapping, got {data!r}")
+        return _FAIL
+    allowed = ("type", "gains", "estimation", "bumpless_time")
+    from .schema import _hint
+    for k in data:
+        if k not in allowed:
+            ctx.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
+    typ = data.get("type")
+    if typ is None:
+        ctx.child("type").error(f"missing required key (one of {', '.join(REGISTRY)})")
+        return _FAIL
+    if typ not in REGISTRY:
+        ctx.child("type").error(f"unknown controller type {typ!r}; known: {', '.join(REGISTRY)}"
+                                f"{_hint(str(typ), list(REGISTRY))}")
+        return _FAIL
+    cls = REGISTRY[typ]
+    gains = build(cls.Gains, data.get("gains", {}), ctx.child("gains"))
+    est = build(EstimationConfig, data.get("estimation", {}), ctx.child("estimation"))
+    bt = data.get("bumpless_time", 0.05)
+    from .schema import convert
+    bt = convert(float, bt, ctx.child("bumpless_time"), (nonneg(),))
+    if any(x is _FAIL for x in (gains, est, bt)) or any(k not in allowed for k in data):
+        return _FAIL
+    return ControllerConfig(typ, gains, est, bt)
+
+
+# ------------------------------------------------------------------ case
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    amplitude: Vec = spec(1.0, nonneg(), doc="tau_d = A sin(2 pi f t + phase) [N m]")
+    frequency_hz: float = spec(0.25, nonneg(), doc="f [Hz] (paper: sin(pi t / 2) -> 0.25)")
+    phase_deg: Vec = spec(0.0, doc="phase per joint [deg]")
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    q_deg: Vec = spec(-0.5, doc="q(0) [deg]")
+    qd_deg_s: Vec = spec(-5.0, doc="qd(0) [deg/s]")
+    motor_deg: Vec | str = spec(0.0, doc="phi(0) [deg], or 'equilibrium' for the cable deflection that holds q(0)")
+    motor_deg_s: Vec = spec(0.0, doc="phid(0) [deg/s]")
+
+    def check(self, err) -> None:
+        if isinstance(self.motor_deg, str) and self.motor_deg != "equilibrium":
+            err("motor_deg", f"must be a number, a list, or 'equilibrium', got {self.motor_deg!r}")
+
+
+@dataclass(frozen=True)
+class CaseConfig:
+    name: str = spec(REQUIRED, doc="case name")
+    duration: float = spec(20.0, positive(), doc="run length [s]")
+    reference: ReferenceConfig = spec(ReferenceConfig())
+    disturbance: DisturbanceConfig = spec(DisturbanceConfig())
+    initial: InitialConfig = spec(InitialConfig())
+    seed: int = spec(0, doc="seed for sensor noise and random faults")
+    variants: dict[str, tuple[Any, ...]] = spec({}, doc="dotted key -> values: the study runs one variant per value")
+
+
+# ------------------------------------------------------------------ loop / safety / run
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    period: float = spec(0.001, in_range(1e-5, 1.0), doc="control period T [s]")
+    clock: Literal["lockstep", "realtime"] = spec("realtime", doc="simulated lockstep or wall clock")
+    wake: Literal["sleep", "spin"] = spec("sleep", doc="sleep to the deadline, or sleep to deadline - margin then spin")
+    spin_margin: float = spec(0.0002, nonneg(), doc="spin margin before the deadline [s]")
+    overrun_policy: Literal["count", "skip", "fault"] = spec("skip", doc="what an overrun does")
+    overrun_fault_after: int = spec(10, (lambda v: v >= 1, "must be >= 1"), doc="consecutive overruns before a fault")
+    rt_priority: int | None = spec(None, in_range(1, 99, False, False), doc="SCHED_FIFO priority; null = leave")
+    cpu_affinity: tuple[int, ...] | None = spec(None, doc="CPUs to pin the loop to; null = leave")
+    lock_memory: bool = spec(False, doc="mlockall(MCL_CURRENT|MCL_FUTURE)")
+    gc: Literal["normal", "freeze", "disable"] = spec("freeze", doc="garbage collector while running")
+    switch_interval: float = spec(0.0005, in_range(1e-6, 0.1), doc="sys.setswitchinterval while running [s]")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    reaction: Literal["hold", "zero_torque", "disable"] = spec("disable", doc="what a latched fault does")
+    fallback: str = spec("tde_pd", doc="controller type used by reaction 'hold'")
+    feedback_timeout_cycles: int = spec(5, (lambda v: v >= 1, "must be >= 1"), doc="stale feedback watchdog")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    robot: RobotConfig
+    controller: ControllerConfig
+    case: CaseConfig
+    loop: LoopConfig
+    safety: SafetyConfig
+    sources: dict[str, str]
+
+    @property
+    def n_joints(self) -> int:
+        return self.robot.n_joints
+
+
+SECTIONS = {"robot": RobotConfig, "case": CaseConfig, "loop": LoopConfig, "safety": SafetyConfig}
+
+
+def _n_joints_of(data: Any) -> int | None:
+    if isinstance(data, dict) and isinstance(data.get("joints"), list) and data["joints"]:
+        return len(data["joints"])
+    return None
+
+
+def detect_kind(data: Any) -> str | None:
+    if not isinstance(data, dict):
+        return None
+    if any(k in data for k in ("robot", "controller", "case")) and "joints" not in data:
+        return "run"
+    if "joints" in data:
+        return "robot"
+    if "type" in data:
+        return "controller"
+    if "reference" in data or "duration" in data:
+        return "case"
+    return None
+
+
+def load_section(kind: str, path: str | Path, n_joints: int | None = None, data=None, lines=None,
+                 prefix: str = "") -> Any:
+    """Load one robot / controller / case file (or an inline section) and validate it."""
+    if data is None:
+        data, lines = load_yaml(path)
+    if kind == "robot" and n_joints is None:
+        n_joints = _n_joints_of(data)
+    ctx = Ctx(str(path), lines or {}, (), prefix, n_joints)
+    if kind == "controller":
+        out = build_controller(data, ctx)
+    else:
+        out = build(SECTIONS[kind], data, ctx)
+    ctx.raise_if_any()
+    return out
+
+
+def load_run(path: str | Path, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Load a run file: its robot, controller and case may be relative paths or inline mappings.
+
+    `overrides` maps dotted keys (controller.gains.kp, robot.plant.cable.stiffness) to
+    values that replace those of the files before validation.
+    """
+    path = Path(path)
+    data, lines = load_yaml(path)
+    return _load_run_tree(data, lines, path, overrides)
+
+
+def load_run_data(data: dict[str, Any], overrides: dict[str, Any] | None = None,
+                  sources: dict[str, str] | None = None) -> RunConfig:
+    """Validate an in-memory run tree (sections inline), e.g. a config with sweep overrides."""
+    run = _load_run_tree(data, {}, Path("<memory>"), overrides)
+    if sources:
+        run = dataclasses.replace(run, sources=dict(sources))
+    return run
+
+
+def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
+    issues: list[Issue] = []
+    top = Ctx(str(path), lines)
+    if not isinstance(data, dict):
+        raise ConfigError([Issue(str(path), "", 1, "expected a mapping with robot, controller and case")])
+    from .schema import _hint
+    allowed = ("robot", "controller", "case", "loop", "safety")
+    for k in data:
+        if k not in allowed:
+            top.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
+    issues.extend(top.issues)
+
+    def resolve(key: str) -> tuple[Any, Any, str, str]:
+        """(data, lines, file, prefix) for a section given inline or as a path."""
+        v = data.get(key)
+        if isinstance(v, str):
+            sub = (path.parent / v).resolve()
+            try:
+                d, ln = load_yaml(sub)
+            except ConfigError as exc:
+                issues.extend(exc.issues)
+                return _FAIL, None, str(sub), ""
+            return d, ln, _rel(sub), ""
+        sub_lines = {k[1:]: ln for k, ln in lines.items() if k and k[0] == key}
+        return v, sub_lines, str(path), key
+
+    for k in overrides or {}:
+        if k.split(".")[0] not in allowed:
+            issues.append(Issue("<override>", k, None, f"unknown section {k.split('.')[0]!r}; use one of "
+                                f"{', '.join(allowed)}"))
+    sections: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    # robot first: it fixes the number of joints that the other files' vectors are checked against
+    n = None
+    for key in ("robot", "controller", "case", "loop", "safety"):
+        if key in ("robot", "controller", "case") and key not in data:
+            issues.append(Issue(str(path), key, None, "missing required key (a path or an inline mapping)"))
+            continue
+        d, ln, file, prefix = resolve(key) if key in data else ({}, {}, str(path), key)
+        if d is _FAIL:
+            continue
+        if overrides:
+            d = apply_overrides(d, {k[len(key) + 1:]: v for k, v in overrides.items() if k.startswith(key + ".")})
+        sources[key] = file
+        ctx = Ctx(file, ln or {}, (), prefix, n)
+        if key == "controller":
+            val = build_controller(d, ctx)
+        else:
+            val = build(SECTIONS[key], d, ctx)
+        issues.extend(ctx.issues)
+        if val is not _FAIL:
+            sections[key] = val
+            if key == "robot":
+                n = val.n_joints
+    if issues:
+        raise ConfigError(issues)
+    run = RunConfig(sections["robot"], sections["controller"], sections["case"], sections["loop"],
+                    sections["safety"], sources)
+    _check_run(run)
+    return run
+
+
+def _check_run(run: RunConfig) -> None:
+    issues: list[Issue] = []
+    T = run.loop.period
+
+    def err_at(section: str):
+        def err(key: str, msg: str):
+            issues.append(Issue(run.sources.get(section, "?"), key, None, msg))
+        return err
+
+    run.controller.estimation.check_period(T, lambda k, m: err_at("controller")(f"estimation.{k}", m))
+    if run.safety.fallback not in REGISTRY:
+        err_at("safety")("safety.fallback", f"unknown controller type {run.safety.fallback!r}")
+    if issues:
+        raise ConfigError(issues)
+
+
+def apply_overrides(data: Any, overrides: dict[str, Any]) -> Any:
+    """Set dotted keys (a.b.0.c) in a plain YAML tree; used by variants and sweeps."""
+    import copy
+
+    data = copy.deepcopy(data) if data is not None else {}
+    for dotted, value in overrides.items():
+        keys = [int(k) if k.isdigit() else k for k in dotted.split(".")]
+        node = data
+        for k in keys[:-1]:
+            if isinstance(node, list):
+                node = node[k]
+            else:
+                node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    return data
+
+
+def _rel(p: Path) -> str:
+    try:
+        return str(p.relative_to(Path.cwd()))
+    except ValueError:
+        return str(p)
+
+
+def to_plain(obj: Any) -> Any:
+    """A config dataclass tree as plain YAML-able data (for `cdr-rt check` and recordings)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, float) and math.isinf(obj):
+        return str(obj)
+    return obj

@@ -1,0 +1,114 @@
+"""The proposed control: TDE + PID-NFTSM manifold + combined adaptive reaching law.
+
+Wang et al. 2021, eqs (6)-(19) with the bounded adaptive gain (14).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..schema import Vec, in_range, nonneg, positive, spec
+from .base import Controller, Measurement, Reference
+from .nftsm import lambdas, surface
+
+
+@dataclass(frozen=True)
+class PidNftsmGains:
+    eta1: Vec = spec(1.0, positive(), doc="linear surface gain (eq 6)")
+    eta2: Vec = spec(1.0, positive(), doc="terminal surface gain (eq 6)")
+    rho1: Vec = spec(0.9, in_range(0.5, 1), doc="0.5 < rho1 < 1 (eq 6)")
+    rho2: Vec = spec(1.05, in_range(1, 2), doc="1 < rho2 < 2 (eq 7)")
+    delta: Vec = spec(0.01, positive(), doc="Delta, the near-zero band of eq (7) [rad]")
+    kp: Vec = spec(80.0, positive(), doc="PID manifold proportional gain (eq 10)")
+    ki: Vec = spec(6.0, positive(), doc="PID manifold integral gain (eq 10)")
+    kd: Vec = spec(1.0, positive(), doc="PID manifold derivative gain (eq 10)")
+    k1: Vec = spec(1.0, positive(), doc="reaching law linear gain (eq 13)")
+    k2: Vec = spec(1.0, positive(), doc="reaching law power gain (eq 13)")
+    beta: Vec = spec(0.6, in_range(0, 1), doc="0 < beta < 1 (eq 13)")
+    k3min: Vec = spec(1.0, positive(), doc="lower bound of k3hat (eq 14)")
+    k3max: Vec = spec(20.0, positive(), doc="upper bound of k3hat (eq 14)")
+    k3_init: Vec | None = spec(None, doc="k3hat(0); defaults to k3min")
+    eps: Vec = spec((0.5, 0.3), positive(), doc="adaptation rate epsilon (eq 14)")
+    theta: Vec = spec(0.5, positive(), doc="Theta, the band of |sPID| where k3hat shrinks (eq 14)")
+    varphi: Vec = spec(0.01, positive(), doc="keeps the shrink rate finite as sPID -> 0 (eq 14)")
+    mbar: Vec = spec(0.15, positive(), doc="Mbar, the TDE inertia gain (eq 15) [kg m^2]")
+
+    def check(self, err) -> None:
+        if any(lo >= hi for lo, hi in zip(*_bcast(self.k3min, self.k3max))):
+            err("k3min", f"must be below k3max (0 < k3min < k3max), got k3min={self.k3min}, k3max={self.k3max}")
+        if self.k3_init is not None and any(not (lo <= k <= hi) for k, lo, hi in
+                                            zip(*_bcast(self.k3_init, self.k3min, self.k3max))):
+            err("k3_init", f"must lie in [k3min, k3max], got {self.k3_init}")
+
+
+def _bcast(*vecs):
+    n = max(len(v) for v in vecs)
+    return [v * n if len(v) == 1 else v for v in vecs]
+
+
+class PidNftsm(Controller):
+    """tau = Mbar*u + Nhat (15), u of (16), sPID of (10)-(11), reaching law (13), gain law (14)."""
+
+    name = "pid_nftsm"
+    Gains = PidNftsmGains
+    gain_bounds = {"k3hat": ("k3min", "k3max")}
+    _state_names = ("int_s", "int_reach", "k3hat")
+
+    def __init__(self, params, period, estimation=None, bumpless_time=0.05):
+        super().__init__(params, period, estimation, bumpless_time)
+        p = self.p
+        p["lam1"], p["lam2"] = lambdas(p["rho1"], p["rho2"], p["delta"])
+        p["k3mid"] = 0.5 * (p["k3min"] + p["k3max"])
+        if p.get("k3_init") is None:
+            p["k3_init"] = p["k3min"]
+
+    def _init(self, shape):
+        super()._init(shape)
+        self.k3hat = np.broadcast_to(self.p["k3_init"], shape).astype(float)
+
+    def _update(self, m: Measurement, r: Reference) -> np.ndarray:
+        p = self.p
+        T = self.period
+        e = r.q - m.q
+        ed = r.dq - m.qd
+        edd = r.ddq - m.qdd
+        w, wd, _ = surface(e, ed, p["eta1"], p["eta2"], p["rho1"], p["rho2"], p["delta"], p["lam1"], p["lam2"])
+        s = ed + p["eta1"] * e + p["eta2"] * w                                    # (6)
+        sd = edd + p["eta1"] * ed + p["eta2"] * wd                                # (11)
+        self.int_s = self.int_s + T * s
+        s_pid = p["kp"] * s + p["ki"] * self.int_s + p["kd"] * sd                 # (10)
+        sgn = np.sign(s_pid)
+        a = np.abs(s_pid)
+        self.k3hat = self._adapt(self.k3hat, a)                                   # (14)
+        reach = p["k1"] * s_pid + p["k2"] * a ** p["beta"] * sgn + self.k3hat * sgn  # (13)
+        self.int_reach = self.int_reach + T * reach
+        u = r.ddq + p["eta1"] * ed + p["eta2"] * wd + (p["kp"] * s + p["ki"] * self.int_s
+                                                       + self.int_reach) / p["kd"]  # (16)
+        nhat = self.tde.update(m.qdd, m.tau_last)                                 # (18)
+        tau = p["mbar"] * u + nhat                                                # (15), (19)
+        self._internals = {"e": e, "ed": ed, "s": s, "s_pid": s_pid, "k3hat": self.k3hat,
+                           "nhat": nhat, "int_s": self.int_s, "int_reach": self.int_reach}
+        return tau
+
+    def _adapt(self, k3: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """One Euler step of eq (14), then kept inside [k3min, k3max].
+
+        At a bound: d/dt k3hat = eps*|sPID|*sgn(k3mid - k3hat) (pushed back inside).
+        Inside: grows as eps*|sPID| above Theta, shrinks as eps/(|sPID|+varphi) below it.
+        """
+        p = self.p
+        lo, hi = p["k3min"], p["k3max"]
+        at_bound = (k3 >= hi) | (k3 <= lo)
+        d = a - p["theta"]
+        grow = p["eps"] * a
+        shrink = p["eps"] / (a + p["varphi"])
+        inside = np.where(d > 0, grow, np.where(d < 0, -shrink, 0.0))
+        bound = p["eps"] * a * np.sign(p["k3mid"] - k3)
+        k3 = k3 + self.period * np.where(at_bound, bound, inside)
+        return np.clip(k3, lo, hi)
+
+    def _absorb(self, dtau: np.ndarray) -> None:
+        # tau is linear in int_reach with slope Mbar / kD (eqs 15-16).
+        self.int_reach = self.int_reach + dtau * self.p["kd"] / self.p["mbar"]

@@ -1,0 +1,244 @@
+"""Lockstep study runner: controller against the simulated plant, no CAN, batched.
+
+Config in, time series and metrics out; deterministic for a given seed. A batch is a
+list of run configurations that differ in gains, plant, disturbance, sensor or
+initial state (same controller type, joints, period, reference and duration); each
+row's result equals the same run done alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .config import ControllerConfig, RunConfig
+from .controllers import REGISTRY, Controller, Measurement
+from .controllers.base import params_as_arrays
+from .estimation import Differentiator
+from .trajectory import Trajectory
+
+# Signals kept per period when recording (name -> shape per row).
+SERIES = ("q", "qd", "ref", "dref", "e", "tau", "nhat", "n_true", "gain", "u_hat", "ed", "ed_singular")
+
+
+def make_controller(cfgs: ControllerConfig | Sequence[ControllerConfig], period: float) -> Controller:
+    """One controller for one config, or for a batch of configs of one type (gains stacked on axis 0)."""
+    if isinstance(cfgs, ControllerConfig):
+        cls = REGISTRY[cfgs.type]
+        return cls(params_as_arrays(cfgs.gains), period, cfgs.estimation, cfgs.bumpless_time)
+    types = {c.type for c in cfgs}
+    if len(types) != 1:
+        raise ValueError(f"a batch needs one controller type, got {sorted(types)}")
+    ests = {c.estimation for c in cfgs}
+    if len(ests) != 1:
+        raise ValueError("a batch needs one estimation configuration")
+    cls = REGISTRY[types.pop()]
+    per = [params_as_arrays(c.gains) for c in cfgs]
+    params: dict[str, Any] = {}
+    for k in per[0]:
+        vals = [p[k] for p in per]
+        if isinstance(vals[0], np.ndarray) or vals[0] is None:
+            if all(v is None for v in vals):
+                params[k] = None
+            else:
+                params[k] = np.stack([np.broadcast_to(v, per[0]["mbar"].shape if "mbar" in per[0] else v.shape)
+                                      for v in vals])
+        else:
+            if len(set(vals)) != 1:
+                raise ValueError(f"a batch needs one value of {k!r}, got {sorted(set(vals))}")
+            params[k] = vals[0]
+    return cls(params, period, ests.pop(), cfgs[0].bumpless_time)
+
+
+@dataclass
+class StudyResult:
+    t: np.ndarray                                   # (K,)
+    metrics: list[dict[str, Any]]                   # one per batch row
+    series: dict[str, np.ndarray] = field(default_factory=dict)   # name -> (K, B, n)
+    controller: str = ""
+    gain_name: str | None = None
+
+    def row(self, i: int) -> dict[str, np.ndarray]:
+        return {k: v[:, i] for k, v in self.series.items()}
+
+
+GAIN_OF = {"pid_nftsm": "k3hat", "van_pid_nftsm": "k4hat"}
+
+
+def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: Sequence[int] | None = None,
+             diverge_deg: float = 90.0) -> StudyResult:
+    """Run the closed loop for one run configuration, or a batch of them, in lockstep."""
+    from sim_bus.plant import Plant  # the study drives the simulator; the loop never imports it
+
+    runs = [runs] if isinstance(runs, RunConfig) else list(runs)
+    r0 = runs[0]
+    n, T = r0.n_joints, r0.loop.period
+    for r in runs[1:]:
+        if r.n_joints != n or r.loop.period != T or r.case.duration != r0.case.duration \
+                or r.case.reference != r0.case.reference:
+            raise ValueError("a batch needs one joint count, period, duration and reference")
+    B = len(runs)
+    K = int(round(r0.case.duration / T))
+    plant = Plant.from_configs([r.robot.plant for r in runs], n, T)
+    plant.set_seeds(list(seeds) if seeds is not None else [r.case.seed for r in runs])
+    plant.set_disturbance([r.case.disturbance for r in runs])
+    q0 = np.radians([r.case.initial.q_deg for r in runs])
+    qd0 = np.radians([r.case.initial.qd_deg_s for r in runs])
+    motor = [r.case.initial.motor_deg for r in runs]
+    if all(isinstance(m, str) for m in motor):
+        phi0: Any = "equilibrium"
+    elif any(isinstance(m, str) for m in motor):
+        raise ValueError("a batch needs one kind of initial motor position")
+    else:
+        phi0 = np.radians(motor)
+    plant.reset(q0, qd0, phi0, np.radians([r.case.initial.motor_deg_s for r in runs]))
+
+    ctrl = make_controller([r.controller for r in runs] if B > 1 else r0.controller, T)
+    traj = Trajectory(r0.case.reference, n, T)
+    diff = Differentiator(r0.controller.estimation, T)
+    mbar = np.broadcast_to(ctrl.p.get("mbar", np.zeros(n)), (B, n))
+    gain_name = GAIN_OF.get(r0.controller.type)
+
+    t = np.arange(K) * T
+    series = {k: np.empty((K, B, n)) for k in SERIES} if record else {}
+    acc = _Metrics(B, n, K, T)
+
+    q_meas = plant.measure()
+    diff.reset(q_meas, qd0)
+    ref = traj.sample(0.0)
+    qd, qdd = diff.qd, diff.qdd
+    tau_last = np.zeros((B, n))
+    ctrl.reset(Measurement(q_meas, qd, qdd, tau_last), ref)
+    alive = np.ones(B, dtype=bool)
+    for k in range(K):
+        tk = k * T
+        if k:
+            q_meas = plant.measure()
+            qd, qdd = diff.update(q_meas)
+            ref = traj.sample(tk)
+        tau = ctrl.update(Measurement(q_meas, qd, qdd, tau_last), ref)
+        bad = ~np.all(np.isfinite(tau), axis=-1)
+        if np.any(bad):
+            alive &= ~bad
+            tau = np.where(bad[:, None], 0.0, tau)
+        plant.apply(tau)
+        tau_last = plant.tau.copy()
+        q_true = plant.q
+        e_true = ref.q - q_true
+        internals = ctrl.internals
+        gain = internals.get(gain_name) if gain_name else None
+        acc.add(k, e_true, tau_last, gain, internals.get("u_hat"))
+        n_true = plant.lumped_n(mbar) if (record or "nhat" in internals) else None
+        if record:
+            s = series
+            s["q"][k], s["qd"][k] = q_true, plant.qd
+            s["ref"][k], s["dref"][k] = ref.q, ref.dq
+            s["e"][k], s["tau"][k] = e_true, tau_last
+            s["nhat"][k] = internals.get("nhat", np.nan)
+            s["n_true"][k] = n_true
+            s["gain"][k] = np.nan if gain is None else gain
+            s["u_hat"][k] = internals.get("u_hat", np.nan)
+            s["ed"][k] = internals.get("ed", np.nan)
+            s["ed_singular"][k] = internals.get("ed_singular", np.nan)
+        if "nhat" in internals:
+            acc.add_nerr(n_true - internals["nhat"])
+        plant.advance()
+        big = np.any(~np.isfinite(plant.x), axis=1) | np.any(np.abs(e_true) > math.radians(diverge_deg), axis=1)
+        alive &= ~big
+        if not np.any(alive):
+            acc.truncate(k + 1)
+            break
+        if np.any(big):
+            # Keep diverged rows finite so they cannot poison the batch's arithmetic.
+            plant.x[big] = np.nan_to_num(plant.x[big], nan=0.0, posinf=0.0, neginf=0.0)
+    return StudyResult(t, acc.finish(alive), series, r0.controller.type, gain_name)
+
+
+class _Metrics:
+    """Streaming metrics, so batched sweeps need no time series in memory."""
+
+    def __init__(self, B: int, n: int, K: int, T: float):
+        self.k1 = int(round(1.0 / T))
+        self.sum2 = np.zeros((B, n))
+        self.sum2_after = np.zeros((B, n))
+        self.maxe = np.zeros((B, n))
+        self.maxe_after = np.zeros((B, n))
+        self.taumax = np.zeros((B, n))
+        self.gmax = np.full((B, n), -np.inf)
+        self.gfinal = np.full((B, n), np.nan)
+        self.uhat = np.zeros((B, n))
+        self.nerr = np.zeros((B, n))
+        self.count = K
+        self.has_gain = self.has_uhat = self.has_nerr = False
+
+    def add(self, k, e, tau, gain, u_hat):
+        ae = np.abs(e)
+        self.sum2 += e * e
+        np.maximum(self.maxe, ae, out=self.maxe)
+        if k >= self.k1:
+            self.sum2_after += e * e
+            np.maximum(self.maxe_after, ae, out=self.maxe_after)
+        np.maximum(self.taumax, np.abs(tau), out=self.taumax)
+        if gain is not None:
+            self.has_gain = True
+            np.maximum(self.gmax, gain, out=self.gmax)
+            self.gfinal = np.array(gain, copy=True)
+        if u_hat is not None:
+            self.has_uhat = True
+            np.maximum(self.uhat, np.abs(u_hat), out=self.uhat)
+
+    def add_nerr(self, d):
+        self.has_nerr = True
+        np.maximum(self.nerr, np.abs(d), out=self.nerr)
+
+    def truncate(self, k):
+        self.count = k
+
+    def finish(self, alive) -> list[dict[str, Any]]:
+        K = max(self.count, 1)
+        Ka = max(self.count - self.k1, 1)
+        deg = 180.0 / math.pi
+        out = []
+        for b in range(self.sum2.shape[0]):
+            div = not bool(alive[b])
+            m = {
+                "rms_deg": (np.sqrt(self.sum2[b] / K) * deg).tolist(),
+                "max_deg": (self.maxe[b] * deg).tolist(),
+                "rms_deg_after_1s": (np.sqrt(self.sum2_after[b] / Ka) * deg).tolist(),
+                "max_deg_after_1s": (self.maxe_after[b] * deg).tolist(),
+                "tau_max": self.taumax[b].tolist(),
+                "gain_final": self.gfinal[b].tolist() if self.has_gain else None,
+                "gain_max": self.gmax[b].tolist() if self.has_gain else None,
+                "u_hat_max": self.uhat[b].tolist() if self.has_uhat else None,
+                "n_err_max": self.nerr[b].tolist() if self.has_nerr else None,
+                "diverged": div,
+            }
+            if div:
+                for key in ("rms_deg", "max_deg", "rms_deg_after_1s", "max_deg_after_1s"):
+                    m[key] = [math.inf] * len(m[key])
+            out.append(m)
+        return out
+
+
+def with_overrides(run: RunConfig, overrides: dict[str, Any]) -> RunConfig:
+    """A copy of `run` with dotted keys replaced (robot.plant.cable.stiffness, controller.gains.kp, ...).
+
+    Values are re-validated through the same builders as files, so a sweep can never run
+    a configuration that `cdr-rt check` would refuse.
+    """
+    from .config import load_run_data, to_plain
+
+    data = {"robot": to_plain(run.robot), "controller": _controller_plain(run.controller),
+            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety)}
+    return load_run_data(data, overrides, sources=run.sources)
+
+
+def _controller_plain(c: ControllerConfig) -> dict[str, Any]:
+    from .config import to_plain
+
+    return {"type": c.type, "gains": to_plain(c.gains), "estimation": to_plain(c.estimation),
+            "bumpless_time": c.bumpless_time}

@@ -1,0 +1,11 @@
+# The default run (`make run`): the paper robot on the in-process simulated bus, in real time,
+# the proposed controller, case 1.
+robot: ../robots/paper_2dof.yaml
+controller: ../controllers/pid_nftsm.yaml
+case: ../cases/case1.yaml
+loop:
+  period: 0.001
+  clock: realtime
+safety:
+  reaction: disable
+  fallback: tde_pd
