@@ -111,8 +111,8 @@ class Trajectory:
         if not self._filt:
             return Reference(q, dq, ddq)
         if self._x is None:
-            # Start at rest on the raw value at t (no jump at start-up).
-            self._x = np.stack([q, np.zeros(self.n), np.zeros(self.n)])
+            # Start at rest on the offset, so even a reference that opens with a step rises smoothly.
+            self._x = np.stack([self.off.copy(), np.zeros(self.n), np.zeros(self.n)])
         else:
             self._x = self._ad @ self._x + np.outer(self._bd, self._r_prev)
         self._r_prev = q

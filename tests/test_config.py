@@ -1,0 +1,165 @@
+"""Configuration: shipped configs load; bad ones give errors naming file, key and line."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cdr_rt.cli import main
+from cdr_rt.config import load_run, load_section
+from cdr_rt.schema import ConfigError
+
+from conftest import CONFIGS
+
+GOOD_CTRL = (CONFIGS / "controllers" / "pid_nftsm.yaml").read_text()
+
+
+def all_config_files():
+    return sorted(p for p in CONFIGS.rglob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", all_config_files(), ids=lambda p: str(p.relative_to(CONFIGS)))
+def test_shipped_configs_are_valid(path, capsys):
+    assert main(["check", str(path)]) == 0
+    assert "valid" in capsys.readouterr().out
+
+
+def test_paper_values_loaded(run_cfg):
+    g = run_cfg.controller.gains
+    assert g.rho1 == (0.9, 0.9) and g.eps == (0.5, 0.3) and g.mbar == (0.15, 0.15)
+    assert run_cfg.robot.plant.cable.stiffness == (2e4, 1e4)
+    assert run_cfg.case.initial.q_deg == (-0.5, -0.5)
+
+
+def _ctrl_error(tmp_path, text, n=2):
+    p = tmp_path / "c.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_section("controller", p, n)
+    return exc.value, p
+
+
+BAD_CONTROLLERS = [
+    # (replacement in the good file, key named, phrase in message)
+    (("rho1: 0.9", "rho1: 1.2"), "gains.rho1", "(0.5, 1)"),
+    (("rho2: 1.05", "rho2: 2.5"), "gains.rho2", "(1, 2)"),
+    (("beta: 0.6", "beta: 1.0"), "gains.beta", "(0, 1)"),
+    (("k3min: 1.0", "k3min: 30.0"), "gains.k3min", "k3max"),
+    (("mbar: [0.15, 0.15]", "mbar: [0.15, -0.1]"), "gains.mbar[1]", "> 0"),
+    (("mbar: [0.15, 0.15]", "mbar: [0.15, 0.15, 0.15]"), "gains.mbar", "one value per joint (2)"),
+    (("kp: 80.0", "kp: fast"), "gains.kp", "expected a number"),
+    (("kp: 80.0", "kpp: 80.0"), "gains.kpp", "did you mean 'kp'"),
+    (("type: pid_nftsm", "type: pid_nftms"), "type", "did you mean 'pid_nftsm'"),
+    (("tde_delay: 1", "tde_delay: 0"), "estimation.tde_delay", ">= 1 period"),
+    (("delta: 0.01", "delta: 0"), "gains.delta", "> 0"),
+    (("eps: [0.5, 0.3]", "eps: .nan"), "gains.eps", "finite"),
+]
+
+
+@pytest.mark.parametrize("edit,key,phrase", BAD_CONTROLLERS, ids=[b[1] for b in BAD_CONTROLLERS])
+def test_bad_controller_names_key_and_line(tmp_path, edit, key, phrase):
+    text = GOOD_CTRL.replace(*edit)
+    assert text != GOOD_CTRL
+    err, p = _ctrl_error(tmp_path, text)
+    issue = next(i for i in err.issues if i.path == key)
+    assert phrase in issue.message
+    line_no = next(n for n, l in enumerate(text.splitlines(), 1) if edit[1].split(":")[0].strip() in l)
+    assert issue.line == line_no
+    assert issue.file == str(p)
+
+
+def test_all_errors_reported_at_once(tmp_path):
+    text = GOOD_CTRL.replace("rho1: 0.9", "rho1: 1.2").replace("beta: 0.6", "beta: 2")
+    err, _ = _ctrl_error(tmp_path, text)
+    assert {"gains.rho1", "gains.beta"} <= {i.path for i in err.issues}
+
+
+def test_broken_yaml_names_line(tmp_path):
+    err, _ = _ctrl_error(tmp_path, "type: pid_nftsm\ngains: {kp: [1, 2\n")
+    assert "invalid YAML" in err.issues[0].message and err.issues[0].line is not None
+
+
+def test_duplicate_key(tmp_path):
+    err, _ = _ctrl_error(tmp_path, "type: pid_nftsm\ngains:\n  kp: 1\n  kp: 2\n")
+    assert err.issues[0].path == "gains.kp" and "duplicate" in err.issues[0].message and err.issues[0].line == 4
+
+
+def _robot_text():
+    return (CONFIGS / "robots" / "paper_2dof.yaml").read_text()
+
+
+@pytest.mark.parametrize("edit,key,phrase", [
+    (("bus: sim0\n    driver:\n      protocol: cia402\n      node_id: 2", "bus: sim0\n    driver:\n      protocol: cia402\n      node_id: 1"),
+     "joints[1].driver.node_id", "already used"),
+    (("stiffness: [2.0e4, 1.0e4]", "stiffness: [2.0e4]"), "plant.cable.stiffness", "one value per joint"),
+    (("protocol: cia402\n      node_id: 1", "protocol: canopen\n      node_id: 1"), "joints[0].driver.protocol", "one of"),
+    (("limits: {torque: 200.0, position_min", "limits: {position_min"), "joints[0].limits.torque", "missing required"),
+    (("- name: shoulder\n    bus: sim0", "- name: shoulder\n    bus: can9"), "joints[0].bus", "no bus 'can9'"),
+    (("bits: null", "bits: 40"), "plant.sensor.bits", "[1, 32]"),
+], ids=["dup-node", "vec-len", "protocol", "missing-torque", "bus", "bits"])
+def test_bad_robot(tmp_path, edit, key, phrase):
+    text = _robot_text()
+    assert edit[0] in text
+    p = tmp_path / "r.yaml"
+    p.write_text(text.replace(*edit))
+    with pytest.raises(ConfigError) as exc:
+        load_section("robot", p)
+    assert any(i.path == key and phrase in i.message for i in exc.value.issues), exc.value
+
+
+def test_run_file_errors_name_the_included_file(tmp_path):
+    bad = tmp_path / "ctrl.yaml"
+    bad.write_text(GOOD_CTRL.replace("rho1: 0.9", "rho1: 0.2"))
+    run = tmp_path / "run.yaml"
+    run.write_text(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}\ncontroller: ctrl.yaml\n"
+                   f"case: {CONFIGS / 'cases' / 'case1.yaml'}\nloops: {{}}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_run(run)
+    paths = {(Path(i.file).name, i.path) for i in exc.value.issues}
+    assert ("ctrl.yaml", "gains.rho1") in paths
+    assert ("run.yaml", "loops") in paths
+
+
+def test_inline_sections_and_nyquist(tmp_path):
+    run = tmp_path / "run.yaml"
+    run.write_text(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}\n"
+                   "controller:\n  type: tde_pd\n  estimation:\n    velocity_filter: {order: 1, cutoff_hz: 800}\n"
+                   f"case: {CONFIGS / 'cases' / 'case1.yaml'}\nloop: {{period: 0.001}}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_run(run)
+    assert any("Nyquist" in i.message and i.path == "estimation.velocity_filter.cutoff_hz" for i in exc.value.issues)
+
+
+def test_scalar_broadcasts_to_joints(run_cfg):
+    assert run_cfg.case.reference.amplitude_deg == (20.0, 20.0)
+    assert run_cfg.controller.gains.kp == (80.0, 80.0)
+
+
+def test_check_cli_exit_code_2_with_errors(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text(GOOD_CTRL.replace("beta: 0.6", "beta: -1"))
+    out = subprocess.run([sys.executable, "-m", "cdr_rt.cli", "check", str(p)], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert f"{p}:" in out.stderr and "gains.beta" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_check_cli_unknown_kind(tmp_path, capsys):
+    p = tmp_path / "x.yaml"
+    p.write_text("hello: 1\n")
+    assert main(["check", str(p)]) == 2
+    assert "cannot tell" in capsys.readouterr().err
+
+
+def test_check_missing_file(capsys):
+    assert main(["check", "/nonexistent.yaml"]) == 2
+    assert "file not found" in capsys.readouterr().err
+
+
+def test_overrides_are_validated():
+    with pytest.raises(ConfigError) as exc:
+        load_run(CONFIGS / "runs" / "default.yaml", {"controller.gains.rho1": 3.0})
+    assert any(i.path == "gains.rho1" for i in exc.value.issues)
+    r = load_run(CONFIGS / "runs" / "default.yaml", {"controller.gains.kp": 50.0})
+    assert r.controller.gains.kp == (50.0, 50.0)
