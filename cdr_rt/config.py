@@ -396,6 +396,8 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
         if overrides:
             d = apply_overrides(d, {k[len(key) + 1:]: v for k, v in overrides.items() if k.startswith(key + ".")})
         sources[key] = file
+        if key == "robot":
+            n = _n_joints_of(d)
         ctx = Ctx(file, ln or {}, (), prefix, n)
         if key == "controller":
             val = build_controller(d, ctx)

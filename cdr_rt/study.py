@@ -107,26 +107,30 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
     series = {k: np.empty((K, B, n)) for k in SERIES} if record else {}
     acc = _Metrics(B, n, K, T)
 
-    q_meas = plant.measure()
+    # A single run works on (n,) arrays: mixed (1, n) x (n,) broadcasting costs ~20 % per numpy call.
+    view = (lambda a: a[0]) if B == 1 else (lambda a: a)
+    q_meas = view(plant.measure())
+    qd0 = view(qd0)
     diff.reset(q_meas, qd0)
     ref = traj.sample(0.0)
     qd, qdd = diff.qd, diff.qdd
-    tau_last = np.zeros((B, n))
+    tau_last = view(np.zeros((B, n)))
     ctrl.reset(Measurement(q_meas, qd, qdd, tau_last), ref)
     alive = np.ones(B, dtype=bool)
+    lim = math.radians(diverge_deg)
     for k in range(K):
         tk = k * T
         if k:
-            q_meas = plant.measure()
+            q_meas = view(plant.measure())
             qd, qdd = diff.update(q_meas)
             ref = traj.sample(tk)
         tau = ctrl.update(Measurement(q_meas, qd, qdd, tau_last), ref)
-        bad = ~np.all(np.isfinite(tau), axis=-1)
-        if np.any(bad):
+        if not np.isfinite(tau).all():
+            bad = ~np.all(np.isfinite(tau.reshape(B, n)), axis=-1)
             alive &= ~bad
-            tau = np.where(bad[:, None], 0.0, tau)
+            tau = np.where(bad[:, None], 0.0, tau.reshape(B, n))
         plant.apply(tau)
-        tau_last = plant.tau.copy()
+        tau_last = view(plant.tau).copy()
         q_true = plant.q
         e_true = ref.q - q_true
         internals = ctrl.internals
@@ -147,7 +151,9 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
         if "nhat" in internals:
             acc.add_nerr(n_true - internals["nhat"])
         plant.advance()
-        big = np.any(~np.isfinite(plant.x), axis=1) | np.any(np.abs(e_true) > math.radians(diverge_deg), axis=1)
+        if np.isfinite(plant.x).all() and np.abs(e_true).max() <= lim:
+            continue
+        big = np.any(~np.isfinite(plant.x), axis=1) | np.any(np.abs(e_true) > lim, axis=1)
         alive &= ~big
         if not np.any(alive):
             acc.truncate(k + 1)
@@ -176,6 +182,10 @@ class _Metrics:
         self.has_gain = self.has_uhat = self.has_nerr = False
 
     def add(self, k, e, tau, gain, u_hat):
+        shape = self.sum2.shape
+        tau = tau.reshape(shape)
+        gain = None if gain is None else gain.reshape(shape)
+        u_hat = None if u_hat is None else u_hat.reshape(shape)
         ae = np.abs(e)
         self.sum2 += e * e
         np.maximum(self.maxe, ae, out=self.maxe)
@@ -193,7 +203,7 @@ class _Metrics:
 
     def add_nerr(self, d):
         self.has_nerr = True
-        np.maximum(self.nerr, np.abs(d), out=self.nerr)
+        np.maximum(self.nerr, np.abs(d).reshape(self.nerr.shape), out=self.nerr)
 
     def truncate(self, k):
         self.count = k

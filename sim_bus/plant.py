@@ -111,6 +111,13 @@ class Plant:
                 self.tau_limit[i] = a.torque_limit
             self.tau_quant[i] = a.quantization
         self._meas_hist: list[np.ndarray] = []
+        # Decided once, so the per-period path does only the work that is configured.
+        self._any_motor = bool(np.any(self.sensor_motor))
+        self._any_noise = bool(np.any(self.noise > 0))
+        self._any_res = bool(np.any(self.resolution > 0))
+        self._res_safe = np.where(self.resolution > 0, self.resolution, 1.0)
+        self._any_quant = bool(np.any(self.tau_quant > 0))
+        self._any_limit = bool(np.any(np.isfinite(self.tau_limit)))
 
     def set_seeds(self, seeds: Sequence[int]) -> None:
         """One noise stream per batch row, so a row's noise depends on its seed only."""
@@ -202,9 +209,10 @@ class Plant:
     # ------------------------------------------------------------------ stepping
     def actuate(self, tau: np.ndarray) -> np.ndarray:
         """Actuator model: saturation, then quantization."""
-        tau = np.clip(np.broadcast_to(tau, (self.B, self.n)), -self.tau_limit, self.tau_limit)
-        q = self.tau_quant
-        if np.any(q > 0):
+        if self._any_limit:
+            tau = np.minimum(np.maximum(tau, -self.tau_limit), self.tau_limit)
+        if self._any_quant:
+            q = self.tau_quant
             tau = np.where(q > 0, np.round(tau / np.where(q > 0, q, 1.0)) * q, tau)
         return tau
 
@@ -236,12 +244,12 @@ class Plant:
 
     def measure(self) -> np.ndarray:
         """Sensor model: joint or motor side, encoder quantization, noise, delay in periods."""
-        pos = np.where(self.sensor_motor[:, None], self.phi, self.q)
-        if np.any(self.noise > 0):
+        pos = np.where(self.sensor_motor[:, None], self.phi, self.q) if self._any_motor else self.q.copy()
+        if self._any_noise:
             pos = pos + self.noise * self._next_noise()
-        res = self.resolution
-        if np.any(res > 0):
-            pos = np.where(res > 0, np.floor(pos / np.where(res > 0, res, 1.0)) * res, pos)
+        if self._any_res:
+            res = self.resolution
+            pos = np.where(res > 0, np.floor(pos / self._res_safe) * res, pos)
         if self.delay:
             self._meas_hist.append(pos)
             if len(self._meas_hist) > self.delay + 1:

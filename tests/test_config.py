@@ -163,3 +163,8 @@ def test_overrides_are_validated():
     assert any(i.path == "gains.rho1" for i in exc.value.issues)
     r = load_run(CONFIGS / "runs" / "default.yaml", {"controller.gains.kp": 50.0})
     assert r.controller.gains.kp == (50.0, 50.0)
+
+
+def test_robot_scalar_override_broadcasts():
+    r = load_run(CONFIGS / "runs" / "default.yaml", {"robot.plant.cable.stiffness": 3e4})
+    assert r.robot.plant.cable.stiffness == (3e4, 3e4)

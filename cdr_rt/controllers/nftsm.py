@@ -25,19 +25,16 @@ def surface(e: np.ndarray, ed: np.ndarray, eta1, eta2, rho1, rho2, delta, lam1, 
     Near branch (sbar != 0 and |e| < Delta): w = lam1 e + lam2 sig(e)^rho2, a smooth
     polynomial that avoids the singular |e|^(rho1-1) of the far branch near e = 0.
     Far branch: w = sig(e)^rho1, wd = rho1 |e|^(rho1-1) ed (0 where e = 0).
+    Written with few numpy calls: a 2-joint update is dominated by per-call overhead.
     """
     ae = np.abs(e)
-    sg = np.sign(e)
-    pos = ae > 0
-    ae_safe = np.where(pos, ae, 1.0)
-    pow1 = ae_safe ** rho1                      # |e|^rho1 (value at e=0 masked below)
-    sig1 = np.where(pos, pow1 * sg, 0.0)
+    nz = ae > 0
+    ae_safe = ae + ~nz                          # 1 where e = 0, so no 0**negative
+    pow1 = ae_safe ** rho1
+    sig1 = pow1 * np.sign(e)                    # sig(e)^rho1, 0 at e = 0
     sbar = ed + eta1 * e + eta2 * sig1
-    near = (sbar != 0) & (ae < delta)
-    pow2m1 = ae_safe ** (rho2 - 1.0)
-    w_near = lam1 * e + lam2 * pow2m1 * ae * sg
-    wd_near = (lam1 + lam2 * rho2 * np.where(pos, pow2m1, 0.0)) * ed  # lam2 = 0 when rho2 = 1
-    wd_far = np.where(pos, rho1 * pow1 / ae_safe, 0.0) * ed
-    w = np.where(near, w_near, sig1)
-    wd = np.where(near, wd_near, wd_far)
+    near = (ae < delta) & (sbar != 0)
+    pow2 = ae ** (rho2 - 1.0)                   # 0 at e = 0 for rho2 > 1 (lam2 = 0 when rho2 = 1)
+    w = np.where(near, e * (lam1 + lam2 * pow2), sig1)
+    wd = np.where(near, lam1 + lam2 * rho2 * pow2, rho1 * pow1 / ae_safe * nz) * ed
     return w, wd, sbar

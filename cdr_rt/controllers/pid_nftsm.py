@@ -96,18 +96,16 @@ class PidNftsm(Controller):
         """One Euler step of eq (14), then kept inside [k3min, k3max].
 
         At a bound: d/dt k3hat = eps*|sPID|*sgn(k3mid - k3hat) (pushed back inside).
-        Inside: grows as eps*|sPID| above Theta, shrinks as eps/(|sPID|+varphi) below it.
+        Inside: eps*|st|^sgn(|sPID|-Theta)*sgn(|sPID|-Theta), i.e. grows as eps*|sPID|
+        above Theta and shrinks as eps/(|sPID|+varphi) below it (0 exactly at Theta).
         """
         p = self.p
         lo, hi = p["k3min"], p["k3max"]
         at_bound = (k3 >= hi) | (k3 <= lo)
-        d = a - p["theta"]
-        grow = p["eps"] * a
-        shrink = p["eps"] / (a + p["varphi"])
-        inside = np.where(d > 0, grow, np.where(d < 0, -shrink, 0.0))
-        bound = p["eps"] * a * np.sign(p["k3mid"] - k3)
-        k3 = k3 + self.period * np.where(at_bound, bound, inside)
-        return np.clip(k3, lo, hi)
+        d = np.sign(a - p["theta"])
+        inside = np.where(d > 0, a, -1.0 / (a + p["varphi"])) * (d != 0)
+        rate = p["eps"] * np.where(at_bound, a * np.sign(p["k3mid"] - k3), inside)
+        return np.clip(k3 + self.period * rate, lo, hi)
 
     def _absorb(self, dtau: np.ndarray) -> None:
         # tau is linear in int_reach with slope Mbar / kD (eqs 15-16).
