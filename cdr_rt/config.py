@@ -54,6 +54,7 @@ class OdriveOptions:
     torque_constant: float = spec(0.0827, positive(), doc="Nm per A (informational; Set_Input_Torque is in N m)")
     watchdog_timeout: float = spec(0.1, nonneg(), doc="axis watchdog [s], 0 = off")
     encoder_rate_ms: int = spec(1, (lambda v: v > 0, "must be > 0"), doc="cyclic encoder estimate period [ms]")
+    heartbeat_ms: int = spec(100, (lambda v: v > 0, "must be > 0"), doc="axis heartbeat period [ms]")
 
 
 @dataclass(frozen=True)

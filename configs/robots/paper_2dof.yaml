@@ -13,14 +13,16 @@ joints:
     driver:
       protocol: cia402
       node_id: 1
-      cia402: {rated_torque: 1.0, counts_per_rev: 131072}
+      gear_ratio: 10.0          # motor turns per joint turn
+      cia402: {rated_torque: 10.0, counts_per_rev: 131072}   # 0x6076 [N m, motor side]; 17-bit motor encoder
     limits: {torque: 200.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: elbow
     bus: sim0
     driver:
       protocol: cia402
       node_id: 2
-      cia402: {rated_torque: 1.0, counts_per_rev: 131072}
+      gear_ratio: 10.0
+      cia402: {rated_torque: 10.0, counts_per_rev: 131072}
     limits: {torque: 200.0, position_min_deg: -150, position_max_deg: 150, tracking_error_deg: 20}
 plant:
   motor:

@@ -1,0 +1,154 @@
+"""MIT mode (Mini-Cheetah firmware, CubeMars AK-series).
+
+Command (id = motor id, 8 bytes, MSB first): p 16 bit, v 12, kp 12, kd 12, t 12.
+Reply (6 bytes, newer CubeMars firmware 8: + temperature, + error code), dispatched on
+data[0] = motor id: p 16, v 12, i (torque) 12. For torque control Kp = Kd = 0 and the
+feed-forward torque carries the command. Ranges are per motor model, from config.
+"""
+
+from __future__ import annotations
+
+import math
+
+import can
+
+from .base import Driver, ProtocolError, message
+
+ENTER = bytes([0xFF] * 7 + [0xFC])
+EXIT = bytes([0xFF] * 7 + [0xFD])
+ZERO = bytes([0xFF] * 7 + [0xFE])
+MAGIC = {ENTER: "enter motor mode", EXIT: "exit motor mode", ZERO: "set zero"}
+
+ERRORS = {0: "no fault", 1: "motor over-temperature", 2: "over-current", 3: "over-voltage", 4: "under-voltage",
+          5: "encoder fault", 6: "MOSFET over-temperature", 7: "motor locked"}
+
+
+def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
+    """The firmware's encoding: truncation of (x - lo) * (2^bits - 1) / (hi - lo); clamped here."""
+    x = min(max(x, lo), hi)
+    return int((x - lo) * ((1 << bits) - 1) / (hi - lo))
+
+
+def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
+    return u * (hi - lo) / ((1 << bits) - 1) + lo
+
+
+class Ranges:
+    def __init__(self, p_max: float, v_max: float, t_max: float, kp_max: float = 500.0, kd_max: float = 5.0):
+        self.p, self.v, self.t, self.kp, self.kd = p_max, v_max, t_max, kp_max, kd_max
+
+
+def pack_command(p: float, v: float, kp: float, kd: float, t: float, r: Ranges) -> bytes:
+    """Encode a command; the position code is capped at 0xFFFE so no command aliases a magic frame."""
+    pu = min(float_to_uint(p, -r.p, r.p, 16), 0xFFFE)
+    vu = float_to_uint(v, -r.v, r.v, 12)
+    kpu = float_to_uint(kp, 0.0, r.kp, 12)
+    kdu = float_to_uint(kd, 0.0, r.kd, 12)
+    tu = float_to_uint(t, -r.t, r.t, 12)
+    return bytes([pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (kpu >> 8), kpu & 0xFF,
+                  kdu >> 4, ((kdu & 0xF) << 4) | (tu >> 8), tu & 0xFF])
+
+
+def unpack_command(data: bytes, r: Ranges) -> tuple[float, float, float, float, float]:
+    if len(data) != 8:
+        raise ProtocolError(f"MIT command must be 8 bytes, got {len(data)}")
+    d = data
+    pu = (d[0] << 8) | d[1]
+    vu = (d[2] << 4) | (d[3] >> 4)
+    kpu = ((d[3] & 0xF) << 8) | d[4]
+    kdu = (d[5] << 4) | (d[6] >> 4)
+    tu = ((d[6] & 0xF) << 8) | d[7]
+    return (uint_to_float(pu, -r.p, r.p, 16), uint_to_float(vu, -r.v, r.v, 12), uint_to_float(kpu, 0, r.kp, 12),
+            uint_to_float(kdu, 0, r.kd, 12), uint_to_float(tu, -r.t, r.t, 12))
+
+
+def pack_reply(motor_id: int, p: float, v: float, t: float, r: Ranges, temperature: int | None = None,
+               error: int | None = None) -> bytes:
+    pu = float_to_uint(p, -r.p, r.p, 16)
+    vu = float_to_uint(v, -r.v, r.v, 12)
+    tu = float_to_uint(t, -r.t, r.t, 12)
+    out = bytes([motor_id & 0xFF, pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (tu >> 8), tu & 0xFF])
+    if error is not None:
+        out += bytes([(temperature if temperature is not None else 40) & 0xFF, error & 0xFF])
+    return out
+
+
+def unpack_reply(data: bytes, r: Ranges) -> tuple[int, float, float, float, int | None, int | None]:
+    """-> (motor id, position, velocity, torque, temperature byte or None, error code or None)."""
+    if len(data) not in (6, 8):
+        raise ProtocolError(f"MIT reply must be 6 or 8 bytes, got {len(data)}")
+    d = data
+    pu = (d[1] << 8) | d[2]
+    vu = (d[3] << 4) | (d[4] >> 4)
+    tu = ((d[4] & 0xF) << 8) | d[5]
+    temp = d[6] if len(d) == 8 else None
+    err = d[7] if len(d) == 8 else None
+    return (d[0], uint_to_float(pu, -r.p, r.p, 16), uint_to_float(vu, -r.v, r.v, 12),
+            uint_to_float(tu, -r.t, r.t, 12), temp, err)
+
+
+class MitDriver(Driver):
+    protocol = "mit"
+    command_latency = 0
+
+    def __init__(self, joint, cfg, period):
+        super().__init__(joint, cfg, period)
+        o = cfg.mit
+        self.r = Ranges(o.p_max, o.v_max, o.t_max, o.kp_max, o.kd_max)
+        self.host_id = o.host_id
+        self._raw_last: float | None = None
+        self._turns = 0
+        self.replies = 0
+        self.temperature: int | None = None
+
+    def owns(self, msg: can.Message) -> bool:
+        return (msg.arbitration_id == self.host_id and not msg.is_extended_id and len(msg.data) in (6, 8)
+                and msg.data[0] == self.node_id)
+
+    def handle(self, msg: can.Message, now: float) -> None:
+        try:
+            _, p, v, t, temp, err = unpack_reply(bytes(msg.data), self.r)
+        except ProtocolError as exc:
+            self.frames_rejected += 1
+            raise ProtocolError(f"{self.joint}: {exc}", msg.arbitration_id, msg.data) from None
+        # Unwrap across +-P_MAX: a jump of more than P_MAX between replies is a wrap.
+        if self._raw_last is not None:
+            d = p - self._raw_last
+            if d > self.r.p:
+                self._turns -= 1
+            elif d < -self.r.p:
+                self._turns += 1
+        self._raw_last = p
+        motor = p + self._turns * 2 * self.r.p
+        fb = self.feedback
+        fb.position = self.units.joint_angle(motor)
+        fb.velocity = self.units.joint_velocity(v)
+        fb.torque = self.units.joint_torque(t)
+        fb.stamp = now
+        fb.frames += 1
+        self.replies += 1
+        self.temperature = temp
+        if err:
+            self._fault(err, f"error byte {err}: {ERRORS.get(err, 'unknown error')}")
+
+    def command(self, tau: float) -> list[can.Message]:
+        return [message(self.node_id, pack_command(0.0, 0.0, 0.0, 0.0, self.units.motor_torque(tau), self.r))]
+
+    def zero_command(self) -> list[can.Message]:
+        return [message(self.node_id, pack_command(0.0, 0.0, 0.0, 0.0, 0.0, self.r))]
+
+    def enter(self) -> list[can.Message]:
+        return [message(self.node_id, ENTER)]
+
+    def exit(self) -> list[can.Message]:
+        return [message(self.node_id, EXIT)]
+
+    def safe_frames(self) -> list[can.Message]:
+        return self.zero_command() + self.exit()
+
+    def frames_per_cycle(self) -> list[int]:
+        return [8, 8]  # command out, reply in (8 covers the newer firmware)
+
+    def reset_unwrap(self) -> None:
+        self._raw_last = None
+        self._turns = 0

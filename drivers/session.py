@@ -1,0 +1,229 @@
+"""The network side: buses with their drivers, frame dispatch, bring-up and safe shutdown.
+
+`BusIO` is the cyclic path (non-blocking drain and send). `Session` runs the slow,
+blocking sequences outside the control cycle (NMT + SDO + 402 state machine, MIT
+enter/zero, ODrive modes) with timeouts on the given clock, so the same code runs on
+the wall clock with hardware and in lockstep with the simulator.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Callable, Iterable
+
+import can
+
+from . import cia402 as C
+from . import mit as M
+from . import odrive as O
+from .base import Driver, ProtocolError
+
+log = logging.getLogger(__name__)
+
+
+class BringupError(RuntimeError):
+    pass
+
+
+class BusIO:
+    """One python-can bus and the drivers on it."""
+
+    def __init__(self, name: str, bus: can.BusABC, drivers: Iterable[Driver]):
+        self.name = name
+        self.bus = bus
+        self.drivers = list(drivers)
+        self.needs_sync = any(d.protocol == "cia402" for d in self.drivers)
+        self.unowned = 0
+        self.rejected = 0
+        self.received = 0
+        self.send_errors = 0
+        self.last_error: str | None = None
+        self.protocol_errors: list[tuple[Driver, ProtocolError]] = []
+
+    def drain(self, now: float, limit: int = 1000) -> int:
+        """Dispatch every waiting frame to its driver; never blocks."""
+        n = 0
+        recv = self.bus.recv
+        while n < limit:
+            msg = recv(0.0)
+            if msg is None:
+                break
+            n += 1
+            self.received += 1
+            for d in self.drivers:
+                if d.owns(msg):
+                    try:
+                        d.handle(msg, now)
+                    except ProtocolError as exc:
+                        self.rejected += 1
+                        self.protocol_errors.append((d, exc))
+                    break
+            else:
+                self.unowned += 1
+        return n
+
+    def send(self, msgs: Iterable[can.Message]) -> bool:
+        ok = True
+        for m in msgs:
+            try:
+                self.bus.send(m, timeout=0.0)
+            except (can.CanError, OSError) as exc:  # ENOBUFS under load, a vanished socketcand server
+                self.send_errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                ok = False
+        return ok
+
+    def sync(self) -> None:
+        if self.needs_sync:
+            self.send([C.sync_message()])
+
+
+class Session:
+    def __init__(self, buses: dict[str, BusIO], clock, period: float, timeout: float = 2.0):
+        self.buses = buses
+        self.clock = clock
+        self.period = period
+        self.timeout = timeout
+        self._armed: list[Driver] = []
+
+    def io_of(self, d: Driver) -> BusIO:
+        for io in self.buses.values():
+            if d in io.drivers:
+                return io
+        raise KeyError(d.joint)
+
+    def poll(self) -> None:
+        now = self.clock.now()
+        for io in self.buses.values():
+            io.drain(now)
+
+    def wait(self, pred: Callable[[], bool], what: str, repeat: Callable[[], None] | None = None,
+             timeout: float | None = None) -> None:
+        """Poll (advancing the clock one period at a time) until pred() or a timeout.
+
+        Drives already switched on keep getting zero-torque commands meanwhile, so their
+        own watchdogs (ODrive, MIT timeout) do not expire while another drive comes up.
+        """
+        deadline = self.clock.now() + (timeout or self.timeout)
+        while True:
+            self.poll()
+            if pred():
+                return
+            if self.clock.now() >= deadline:
+                raise BringupError(f"{what}: no answer within {timeout or self.timeout:g} s")
+            self.clock.sleep_until(self.clock.now() + self.period)
+            self._keepalive()
+            if repeat:
+                repeat()
+
+    def _keepalive(self) -> None:
+        for d in self._armed:
+            if d.protocol != "cia402":
+                self.io_of(d).send(d.command(0.0))
+
+    # ------------------------------------------------------------------ CiA 402
+    def sdo(self, d: C.Cia402Driver, index: int, sub: int, value: int | None = None, size: int = 4) -> int | None:
+        io = self.io_of(d)
+        d.sdo_replies.clear()
+        io.send([C.sdo_upload(d.node_id, index, sub) if value is None
+                 else C.sdo_download(d.node_id, index, sub, value, size)])
+        what = f"{d.joint}: SDO {'read' if value is None else 'write'} 0x{index:04X}:{sub}"
+        self.wait(lambda: any(r[1] == index and r[2] == sub for r in d.sdo_replies), what)
+        kind, _, _, val = next(r for r in d.sdo_replies if r[1] == index and r[2] == sub)
+        if kind == "abort":
+            raise BringupError(f"{what} refused: {C.SDO_ABORTS.get(val, 'abort')} (0x{val:08X})")
+        return val
+
+    def _cia402_up(self, d: C.Cia402Driver) -> None:
+        io = self.io_of(d)
+        io.send([C.nmt_message(C.NMT_PREOP, d.node_id)])
+        self.wait(lambda: d.nmt_state in ("PRE-OPERATIONAL", "OPERATIONAL"), f"{d.joint}: NMT pre-operational")
+        rated = self.sdo(d, 0x6076, 0)
+        if rated != int(round(d.rated * 1000)):
+            raise BringupError(f"{d.joint}: drive reports rated torque 0x6076 = {rated} mN m, the robot config says "
+                               f"{d.rated * 1000:g} mN m (driver.cia402.rated_torque)")
+        for index, sub, value, size in d.configuration():
+            self.sdo(d, index, sub, value, size)
+        mode = self.sdo(d, 0x6061, 0)
+        if mode != C.MODE_CST:
+            raise BringupError(f"{d.joint}: drive did not switch to CST (0x6061 = {mode})")
+        io.send([C.nmt_message(C.NMT_START, d.node_id)])
+        self.wait(lambda: d.nmt_state == "OPERATIONAL", f"{d.joint}: NMT operational")
+        for cw, target in ((C.CW_FAULT_RESET, None), (C.CW_SHUTDOWN, "READY TO SWITCH ON"),
+                           (C.CW_SWITCH_ON, "SWITCHED ON"), (C.CW_ENABLE, "OPERATION ENABLED")):
+            def step(cw=cw):
+                io.send(d.control(cw))
+                io.sync()
+            step()
+            if target:
+                self.wait(lambda t=target: d.state == t, f"{d.joint}: 402 state {target} "
+                          f"(statusword 0x{d.statusword:04X})", repeat=step)
+            else:
+                self.wait(lambda: d.state not in ("FAULT", "UNKNOWN"), f"{d.joint}: fault reset", repeat=step)
+                d.clear_fault()
+
+    # ------------------------------------------------------------------ MIT
+    def _mit_up(self, d: M.MitDriver) -> None:
+        io = self.io_of(d)
+        n0 = d.replies
+        io.send(d.zero_command())           # a zero command first: the motor replays its last one on enable
+        self.wait(lambda: d.replies > n0, f"{d.joint}: MIT motor {d.node_id} reply to a zero command")
+        n0 = d.replies
+        io.send(d.enter())
+        self.wait(lambda: d.replies > n0, f"{d.joint}: MIT motor {d.node_id} enter motor mode")
+        if d.fault:
+            raise BringupError(f"{d.joint}: {d.fault.reason}")
+
+    # ------------------------------------------------------------------ ODrive
+    def _odrive_up(self, d: O.OdriveDriver) -> None:
+        io = self.io_of(d)
+        self.wait(lambda: d.heartbeats > 0, f"{d.joint}: ODrive node {d.node_id} heartbeat")
+        io.send(d.clear_errors() + d.set_controller_mode() + d.command(0.0) + d.set_axis_state(O.AXIS_CLOSED_LOOP))
+        d.clear_fault()
+        self.wait(lambda: d.axis_state == O.AXIS_CLOSED_LOOP and d.axis_error == 0,
+                  f"{d.joint}: ODrive node {d.node_id} CLOSED_LOOP_CONTROL (state {d.axis_state}, "
+                  f"error {O.error_names(d.axis_error)})", repeat=lambda: io.send(d.command(0.0)))
+
+    # ------------------------------------------------------------------ all
+    def bring_up(self, drivers: Iterable[Driver]) -> None:
+        """Configure and enable every drive with zero torque; on any failure, disable them all."""
+        drivers = list(drivers)
+        self._armed = []
+        try:
+            for d in drivers:
+                {"cia402": self._cia402_up, "mit": self._mit_up, "odrive": self._odrive_up}[d.protocol](d)
+                self._armed.append(d)
+            self.wait(lambda: all(math.isfinite(d.feedback.position) for d in drivers), "first feedback",
+                      repeat=lambda: self._cycle_zero(drivers))
+            for d in drivers:
+                d.clear_fault()
+                d.enabled = True
+        except Exception:
+            self.shutdown(drivers)
+            raise
+
+    def _cycle_zero(self, drivers) -> None:
+        for io in self.buses.values():
+            io.send([m for d in drivers if d in io.drivers for m in d.command(0.0)])
+            io.sync()
+
+    def shutdown(self, drivers: Iterable[Driver]) -> None:
+        """Each protocol's safe state; best effort on every drive even if one bus fails."""
+        drivers = list(drivers)
+        for d in drivers:
+            d.enabled = False
+        for io in self.buses.values():
+            mine = [d for d in drivers if d in io.drivers]
+            for d in mine:
+                if d.protocol == "cia402":
+                    io.send(d.control(C.CW_QUICK_STOP))
+                    io.sync()
+                    io.send(d.control(C.CW_DISABLE_VOLTAGE))
+                    io.sync()
+                else:
+                    io.send(d.safe_frames())
+        try:
+            self.poll()
+        except Exception:  # pragma: no cover - a vanished bus at shutdown
+            pass

@@ -1,0 +1,199 @@
+"""The simulated robot behind one or more CAN channels: plant + firmware twins.
+
+Frames sent on a channel reach every other endpoint on it (like a real bus) and the
+twins on it. Time advances either in lockstep (the control loop's clock calls
+`advance_to`) or in real time (a thread steps the plant on the wall clock).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from typing import Callable
+
+import can
+import numpy as np
+
+from cdr_rt.config import CaseConfig, RobotConfig
+
+from .firmware import TWINS
+from .plant import Plant
+
+log = logging.getLogger(__name__)
+
+_REGISTRY: dict[str, "SimRobot"] = {}
+_REG_LOCK = threading.Lock()
+
+
+def lookup(channel: str) -> "SimRobot | None":
+    with _REG_LOCK:
+        return _REGISTRY.get(channel)
+
+
+class SimRobot:
+    """A simulated robot: one plant, one twin per joint, one channel per configured bus."""
+
+    def __init__(self, robot: RobotConfig, case: CaseConfig | None = None, period: float = 0.001,
+                 realtime: bool = False, seed: int | None = None):
+        self.robot = robot
+        self.period = float(period)
+        self.realtime = realtime
+        self.lock = threading.RLock()
+        self.t = 0.0
+        self.k = 0
+        n = robot.n_joints
+        self.plant = Plant.from_config(robot.plant, n, period, seed=case.seed if case and seed is None else (seed or 0))
+        if case is not None:
+            self.plant.set_disturbance(case.disturbance)
+            init = case.initial
+            phi = "equilibrium" if isinstance(init.motor_deg, str) else np.radians(init.motor_deg)
+            self.plant.reset(np.radians(init.q_deg), np.radians(init.qd_deg_s), phi, np.radians(init.motor_deg_s))
+        else:
+            self.plant.reset(np.zeros(n), np.zeros(n), "equilibrium")
+        self.channels: dict[str, str] = {name: bus.channel for name, bus in robot.buses.items()}
+        self.endpoints: dict[str, list] = {ch: [] for ch in self.channels.values()}
+        self.twins = []
+        self.twins_on: dict[str, list] = {ch: [] for ch in self.channels.values()}
+        for j in robot.joints:
+            ch = self.channels[j.bus]
+            twin = TWINS[j.driver.protocol](j, self._sender(ch))
+            self.twins.append(twin)
+            self.twins_on[ch].append(twin)
+        self.frame_hooks: list[Callable[[str, can.Message], can.Message | None]] = []  # fault injection
+        self._meas = self.plant.measure()[0].copy()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self.overruns = 0
+        for tw in self.twins:
+            tw.on_period(self.t, float(self._meas[self.twins.index(tw)]), float(self.plant.qd[0, self.twins.index(tw)]))
+        for tw in self.twins:
+            tw.power_on(self.t)
+
+    # ------------------------------------------------------------ registry
+    def register(self) -> "SimRobot":
+        with _REG_LOCK:
+            for ch in self.channels.values():
+                if ch in _REGISTRY and _REGISTRY[ch] is not self:
+                    raise RuntimeError(f"simulated channel {ch!r} is already in use by another robot")
+                _REGISTRY[ch] = self
+        return self
+
+    def unregister(self) -> None:
+        self.stop()
+        with _REG_LOCK:
+            for ch in list(_REGISTRY):
+                if _REGISTRY[ch] is self:
+                    del _REGISTRY[ch]
+
+    # ------------------------------------------------------------ frames
+    def now(self) -> float:
+        return time.monotonic() if self.realtime else self.t
+
+    def _sender(self, channel: str):
+        def send(msg: can.Message) -> None:
+            msg.timestamp = self.now()
+            self._to_endpoints(channel, msg, None)
+        return send
+
+    def _to_endpoints(self, channel: str, msg: can.Message, sender) -> None:
+        for hook in self.frame_hooks:
+            msg = hook(channel, msg)
+            if msg is None:
+                return
+        for ep in self.endpoints[channel]:
+            if ep is not sender or ep.receive_own_messages:
+                ep._push(msg)
+
+    def deliver(self, channel: str, msg: can.Message, sender) -> None:
+        """A frame sent by an endpoint on `channel`: to the other endpoints and to the twins."""
+        with self.lock:
+            msg = can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                              is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                              dlc=msg.dlc, timestamp=self.now(), channel=channel)
+            self._to_endpoints(channel, msg, sender)
+            for tw in self.twins_on[channel]:
+                tw.on_frame(msg, self.t)
+
+    def attach(self, channel: str, endpoint) -> None:
+        with self.lock:
+            if channel not in self.endpoints:
+                raise can.CanInitializationError(
+                    f"simulated robot {self.robot.name!r} has no channel {channel!r} "
+                    f"(has: {', '.join(self.endpoints)})")
+            self.endpoints[channel].append(endpoint)
+
+    def detach(self, channel: str, endpoint) -> None:
+        with self.lock:
+            if endpoint in self.endpoints.get(channel, []):
+                self.endpoints[channel].remove(endpoint)
+
+    # ------------------------------------------------------------ time
+    def step(self) -> None:
+        """One period: the twins' torques act on the plant, then the twins see the new state."""
+        with self.lock:
+            tau = np.array([tw.joint_torque() for tw in self.twins])
+            self.plant.step(tau)
+            self.k += 1
+            self.t = self.k * self.period
+            self._meas = self.plant.measure()[0].copy()
+            qd = self.plant.qd[0]
+            for i, tw in enumerate(self.twins):
+                tw.on_period(self.t, float(self._meas[i]), float(qd[i]))
+
+    def advance_to(self, t: float) -> None:
+        while self.t < t - 0.5 * self.period:
+            self.step()
+
+    def start(self) -> None:
+        """Real time: step the plant on the wall clock in a thread (absolute deadlines)."""
+        if self._thread is not None:
+            return
+        self.realtime = True
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"sim-{self.robot.name}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        t0 = time.monotonic() - self.t
+        k = self.k
+        while not self._stop.is_set():
+            k += 1
+            deadline = t0 + k * self.period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -self.period:
+                self.overruns += 1
+            self.step()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    # ------------------------------------------------------------ truth, for tests and studies
+    @property
+    def q(self) -> np.ndarray:
+        return self.plant.q[0].copy()
+
+
+class LockstepClock:
+    """The simulator's clock: sleeping to a deadline advances the simulated robot(s) to it."""
+
+    def __init__(self, *robots: SimRobot):
+        self.robots = list(robots)
+        self.t = robots[0].t if robots else 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline: float) -> float:
+        if deadline > self.t:
+            self.t = deadline
+            for r in self.robots:
+                r.advance_to(deadline)
+        return self.t
