@@ -277,7 +277,10 @@ class LoopConfig:
 class SafetyConfig:
     reaction: Literal["hold", "zero_torque", "disable"] = spec("disable", doc="what a latched fault does")
     fallback: str = spec("tde_pd", doc="controller type used by reaction 'hold'")
-    feedback_timeout_cycles: int = spec(5, (lambda v: v >= 1, "must be >= 1"), doc="stale feedback watchdog")
+    feedback_timeout_cycles: int = spec(5, (lambda v: v >= 1, "must be >= 1"),
+                                        doc="fault when a joint has no fresh frame for this many cycles")
+    torque_fault_ratio: float = spec(3.0, in_range(1, None, lo_open=False),
+                                     doc="controller torque beyond this x the limit is a fault, not a clamp")
 
 
 @dataclass(frozen=True)

@@ -90,9 +90,8 @@ class Driver:
     """
 
     protocol: ClassVar[str] = ""
-    # Periods between sending a torque command and the drive applying it
-    # (CiA 402 CST applies an RPDO at the next SYNC: 1).
-    command_latency: ClassVar[int] = 0
+    # Cycles between the instant a reported position was sampled and the cycle that reads it.
+    feedback_delay: ClassVar[int] = 0
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         self.joint = joint
@@ -111,6 +110,9 @@ class Driver:
 
     def handle(self, msg: can.Message, now: float) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def supervise(self, now: float) -> None:
+        """Time-based checks (heartbeat loss); called once per cycle, never blocks."""
 
     # -- cyclic
     def command(self, tau: float) -> list[can.Message]:  # pragma: no cover - abstract

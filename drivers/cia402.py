@@ -139,7 +139,7 @@ def decode_sdo_response(data: bytes) -> tuple[str, int, int, int | None]:
 
 class Cia402Driver(Driver):
     protocol = "cia402"
-    command_latency = 1  # the RPDO is applied at the next SYNC
+    feedback_delay = 1  # sampled at the SYNC / command that applies the torque, read next cycle
 
     def __init__(self, joint, cfg, period):
         super().__init__(joint, cfg, period)

@@ -89,7 +89,7 @@ def unpack_reply(data: bytes, r: Ranges) -> tuple[int, float, float, float, int 
 
 class MitDriver(Driver):
     protocol = "mit"
-    command_latency = 0
+    feedback_delay = 1  # sampled at the SYNC / command that applies the torque, read next cycle
 
     def __init__(self, joint, cfg, period):
         super().__init__(joint, cfg, period)

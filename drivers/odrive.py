@@ -77,7 +77,6 @@ def decode_f32x2(data: bytes, what: str) -> tuple[float, float]:
 
 class OdriveDriver(Driver):
     protocol = "odrive"
-    command_latency = 0
 
     def __init__(self, joint, cfg, period):
         super().__init__(joint, cfg, period)

@@ -107,6 +107,6 @@ class PidNftsm(Controller):
         rate = p["eps"] * np.where(at_bound, a * np.sign(p["k3mid"] - k3), inside)
         return np.clip(k3 + self.period * rate, lo, hi)
 
-    def _absorb(self, dtau: np.ndarray) -> None:
-        # tau is linear in int_reach with slope Mbar / kD (eqs 15-16).
-        self.int_reach = self.int_reach + dtau * self.p["kd"] / self.p["mbar"]
+    # Bumpless starts use the base class's decaying torque offset: absorbing the mismatch into
+    # int_reach instead acts like an initial sPID error that the reaching law (k1 = 1/s) takes
+    # about a second to remove (measured: a visible lag after every start and swap).

@@ -1,0 +1,97 @@
+"""Assemble a control loop from a run configuration: buses, drivers, session, clock.
+
+The only place that decides between hardware and simulation: a bus with interface
+`cdr_sim` gets the simulated robot behind it (started here if nobody else did), and
+`loop.clock: lockstep` takes the simulator's clock instead of the wall clock.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import can
+
+from drivers import make_driver
+from drivers.busload import check_bus_load
+from drivers.session import BusIO, Session
+
+from .config import RunConfig
+from .loop import ControlLoop
+from .timing import WallClock
+
+log = logging.getLogger(__name__)
+
+
+class StartupError(RuntimeError):
+    """A start that cannot proceed (bus absent, drive silent, bad config): one clear line."""
+
+
+@dataclass
+class Launched:
+    loop: ControlLoop
+    buses: dict[str, can.BusABC]
+    sims: list = field(default_factory=list)
+
+    def close(self) -> None:
+        for b in self.buses.values():
+            try:
+                b.shutdown()
+            except Exception:  # pragma: no cover - best effort at exit
+                log.exception("bus shutdown")
+        for s in self.sims:
+            s.unregister()
+
+
+def open_buses(run: RunConfig, realtime_sim: bool) -> tuple[dict[str, can.BusABC], list]:
+    sims = []
+    buses: dict[str, can.BusABC] = {}
+    sim_names = [n for n, b in run.robot.buses.items() if b.interface == "cdr_sim"]
+    if sim_names:
+        from sim_bus.world import SimRobot, lookup
+
+        if lookup(run.robot.buses[sim_names[0]].channel) is None:
+            robot = SimRobot(run.robot, run.case, run.loop.period, realtime=realtime_sim).register()
+            if realtime_sim:
+                robot.start()
+            sims.append(robot)
+    try:
+        for name, b in run.robot.buses.items():
+            kwargs = dict(b.options)
+            if b.interface not in ("cdr_sim", "socketcand", "virtual"):
+                kwargs.setdefault("bitrate", b.bitrate)
+            buses[name] = can.Bus(interface=b.interface, channel=b.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        for bus in buses.values():
+            bus.shutdown()
+        for s in sims:
+            s.unregister()
+        raise StartupError(f"cannot open bus {name!r} ({b.interface}:{b.channel}): {exc}") from None
+    return buses, sims
+
+
+def launch(run: RunConfig) -> Launched:
+    """Open buses and build the loop (drives not yet enabled: call loop.start())."""
+    try:
+        loads = check_bus_load(run.robot, run.loop.period)
+    except ValueError as exc:
+        raise StartupError(str(exc)) from None
+    for b in loads:
+        log.info("%s", b)
+    lockstep = run.loop.clock == "lockstep"
+    if lockstep and any(b.interface != "cdr_sim" for b in run.robot.buses.values()):
+        raise StartupError("loop.clock lockstep needs every bus on the simulator (interface cdr_sim)")
+    buses, sims = open_buses(run, realtime_sim=not lockstep)
+    drivers = [make_driver(j, run.loop.period) for j in run.robot.joints]
+    ios = {name: BusIO(name, bus, [d for d, j in zip(drivers, run.robot.joints) if j.bus == name])
+           for name, bus in buses.items()}
+    if lockstep:
+        from sim_bus.world import LockstepClock, lookup
+
+        robots = {id(r): r for r in (lookup(run.robot.buses[n].channel) for n in buses)}.values()
+        clock = LockstepClock(*robots)
+    else:
+        clock = WallClock(run.loop.wake, run.loop.spin_margin)
+    session = Session(ios, clock, run.loop.period)
+    loop = ControlLoop(run, ios, drivers, clock, session)
+    return Launched(loop, buses, sims)

@@ -1,0 +1,171 @@
+"""The final stage between the controller and the drivers; no controller can bypass it.
+
+Every limit comes from config. A fault latches: motion never resumes by itself, only
+after an explicit reset. Pure logic: no CAN, no clock (times are arguments).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .controllers import Controller, Reference
+
+log = logging.getLogger(__name__)
+
+# Fault causes (stable strings: tests, telemetry and the control socket use them)
+NONFINITE_TORQUE = "nonfinite_torque"
+TORQUE_RANGE = "torque_out_of_range"
+NONFINITE_INTERNAL = "nonfinite_internal"
+GAIN_BOUNDS = "gain_out_of_bounds"
+STALE_FEEDBACK = "stale_feedback"
+BAD_FEEDBACK = "bad_feedback"
+POSITION_LIMIT = "position_limit"
+VELOCITY_LIMIT = "velocity_limit"
+TRACKING_ERROR = "tracking_error"
+DRIVER_FAULT = "driver_fault"
+OVERRUN = "overrun_streak"
+BUS_ERROR = "bus_error"
+# Faults after which the measured state cannot be trusted: 'hold' escalates to 'disable'.
+NO_FEEDBACK = {STALE_FEEDBACK, BAD_FEEDBACK, DRIVER_FAULT, BUS_ERROR}
+
+
+@dataclass(frozen=True)
+class Fault:
+    cause: str
+    joint: str | None
+    detail: str
+    cycle: int
+    time: float
+    values: dict[str, Any] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        j = f" joint {self.joint}" if self.joint else ""
+        return f"FAULT {self.cause}{j} at cycle {self.cycle} (t={self.time:.3f} s): {self.detail}"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"cause": self.cause, "joint": self.joint, "detail": self.detail, "cycle": self.cycle,
+                "time": self.time, "values": self.values}
+
+
+class Safety:
+    def __init__(self, joints: Sequence, cfg, period: float):
+        self.names = [j.name for j in joints]
+        lim = [j.limits for j in joints]
+        self.tau_max = np.array([l.torque for l in lim])
+        self.tau_fault = self.tau_max * cfg.torque_fault_ratio
+        rate = [l.torque_rate if l.torque_rate is not None else math.inf for l in lim]
+        self.dtau_max = np.array(rate) * period
+        self.q_min = np.radians([l.position_min_deg for l in lim])
+        self.q_max = np.radians([l.position_max_deg for l in lim])
+        margin = np.radians([l.soft_margin_deg for l in lim])
+        self.soft_min, self.soft_max = self.q_min + margin, self.q_max - margin
+        self.qd_max = np.radians([l.velocity_deg_s for l in lim])
+        self.e_max = np.radians([l.tracking_error_deg for l in lim])
+        self.cfg = cfg
+        self.period = period
+        self.fault: Fault | None = None
+        self.clamped = np.zeros(len(joints), dtype=np.int64)       # cycles a joint's torque was clamped
+        self.rate_limited = np.zeros(len(joints), dtype=np.int64)
+        self.ref_clamped = np.zeros(len(joints), dtype=np.int64)
+        self.last_tau = np.zeros(len(joints))
+        self.faults_seen: list[Fault] = []
+
+    # ------------------------------------------------------------------ latch
+    def trip(self, cause: str, joint: int | str | None, detail: str, cycle: int, t: float, **values) -> Fault:
+        if self.fault is None:
+            name = self.names[joint] if isinstance(joint, (int, np.integer)) else joint
+            self.fault = Fault(cause, name, detail, cycle, t, {k: _plain(v) for k, v in values.items()})
+            self.faults_seen.append(self.fault)
+            log.error("%s", self.fault)      # once, with its cause, the joint and the values
+        return self.fault
+
+    def reset(self) -> None:
+        self.fault = None
+        self.last_tau[:] = 0.0
+
+    # ------------------------------------------------------------------ stages
+    def clamp_reference(self, ref: Reference) -> Reference:
+        """Soft position limits: the reference is kept inside the hard limits by the margin."""
+        q = np.minimum(np.maximum(ref.q, self.soft_min), self.soft_max)
+        if np.any(q != ref.q):
+            hit = q != ref.q
+            self.ref_clamped += hit
+            return Reference(q, np.where(hit, 0.0, ref.dq), np.where(hit, 0.0, ref.ddq))
+        return ref
+
+    def check_state(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> None:
+        if self.fault is not None:
+            return
+        if not np.all(np.isfinite(q)):
+            j = int(np.argmin(np.isfinite(q)))
+            self.trip(BAD_FEEDBACK, j, f"position is {q[j]}", cycle, t, q=q)
+            return
+        out = (q < self.q_min) | (q > self.q_max)
+        if np.any(out):
+            j = int(np.argmax(out))
+            self.trip(POSITION_LIMIT, j, f"position {math.degrees(q[j]):.2f} deg outside the hard limits "
+                      f"[{math.degrees(self.q_min[j]):.1f}, {math.degrees(self.q_max[j]):.1f}] deg", cycle, t, q=q)
+            return
+        fast = np.abs(qd) > self.qd_max
+        if np.any(fast):
+            j = int(np.argmax(fast))
+            self.trip(VELOCITY_LIMIT, j, f"velocity {math.degrees(qd[j]):.1f} deg/s above "
+                      f"{math.degrees(self.qd_max[j]):.1f} deg/s", cycle, t, qd=qd)
+            return
+        e = np.abs(ref.q - q)
+        far = e > self.e_max
+        if np.any(far):
+            j = int(np.argmax(far))
+            self.trip(TRACKING_ERROR, j, f"tracking error {math.degrees(e[j]):.2f} deg above "
+                      f"{math.degrees(self.e_max[j]):.1f} deg", cycle, t, e=e)
+
+    def check_controller(self, ctrl: Controller, cycle: int, t: float) -> None:
+        if self.fault is not None:
+            return
+        bad = ctrl.gains_in_bounds()
+        if bad:
+            name = bad[0]
+            self.trip(GAIN_BOUNDS, None, f"{ctrl.name}.{name} = {getattr(ctrl, name)} outside its configured "
+                      f"bounds", cycle, t, gain=getattr(ctrl, name))
+            return
+        for k, v in ctrl.internals.items():
+            if not np.all(np.isfinite(v)):
+                self.trip(NONFINITE_INTERNAL, None, f"{ctrl.name} internal {k} = {v}", cycle, t, value=v)
+                return
+
+    def limit_torque(self, tau: np.ndarray, cycle: int, t: float) -> np.ndarray:
+        """Clamp and rate-limit; non-finite or far out-of-range torque is a fault (and becomes 0)."""
+        if not np.all(np.isfinite(tau)):
+            j = int(np.argmin(np.isfinite(tau)))
+            self.trip(NONFINITE_TORQUE, j, f"controller torque is {tau[j]}", cycle, t, tau=tau)
+            return np.zeros_like(self.last_tau)
+        over = np.abs(tau) > self.tau_fault
+        if np.any(over):
+            j = int(np.argmax(over))
+            self.trip(TORQUE_RANGE, j, f"controller torque {tau[j]:.1f} N m beyond {self.tau_fault[j]:.1f} N m "
+                      f"({self.cfg.torque_fault_ratio:g} x the limit)", cycle, t, tau=tau)
+            return np.zeros_like(self.last_tau)
+        out = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
+        self.clamped += out != tau
+        lo, hi = self.last_tau - self.dtau_max, self.last_tau + self.dtau_max
+        limited = np.minimum(np.maximum(out, lo), hi)
+        self.rate_limited += limited != out
+        self.last_tau = limited
+        return limited
+
+    def counters(self) -> dict[str, list[int]]:
+        return {"torque_clamped": self.clamped.tolist(), "torque_rate_limited": self.rate_limited.tolist(),
+                "reference_clamped": self.ref_clamped.tolist()}
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return [float(x) for x in v.ravel()]
+    if isinstance(v, (np.floating, np.integer)):
+        return float(v)
+    return v

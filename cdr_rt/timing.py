@@ -1,0 +1,204 @@
+"""Clocks, wake strategies, preallocated timing histograms, and the real-time settings.
+
+The wall clock sleeps to absolute deadlines of CLOCK_MONOTONIC (clock_nanosleep with
+TIMER_ABSTIME through ctypes where available), never relative sleeps, so N cycles take N
+periods without drift. The lockstep clock lives in the simulator (sim_bus.world).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+# ------------------------------------------------------------------ absolute sleep
+
+_CLOCK_MONOTONIC = 1
+_TIMER_ABSTIME = 1
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+def _load_nanosleep():
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.clock_nanosleep
+        fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.POINTER(_Timespec)]
+        fn.restype = ctypes.c_int
+        return fn
+    except (OSError, AttributeError):  # pragma: no cover - non-Linux
+        return None
+
+
+_NANOSLEEP = _load_nanosleep()
+
+
+def sleep_until_abs(deadline: float) -> None:
+    """Sleep until `deadline` on time.monotonic() (CLOCK_MONOTONIC on Linux), absolute."""
+    if _NANOSLEEP is not None:
+        sec = int(deadline)
+        ts = _Timespec(sec, int((deadline - sec) * 1e9))
+        while _NANOSLEEP(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ctypes.byref(ts), None) == 4:  # EINTR
+            pass
+        return
+    remaining = deadline - time.monotonic()  # pragma: no cover
+    if remaining > 0:  # pragma: no cover
+        time.sleep(remaining)
+
+
+class WallClock:
+    """The monotonic wall clock with a wake strategy: 'sleep', or 'spin' (sleep to deadline - margin, then spin)."""
+
+    def __init__(self, wake: str = "sleep", spin_margin: float = 0.0002):
+        self.wake = wake
+        self.margin = spin_margin
+        self.now = time.monotonic
+
+    def sleep_until(self, deadline: float) -> float:
+        if self.wake == "spin":
+            if deadline - self.margin > time.monotonic():
+                sleep_until_abs(deadline - self.margin)
+            now = time.monotonic()
+            while now < deadline:
+                now = time.monotonic()
+            return now
+        if deadline > time.monotonic():
+            sleep_until_abs(deadline)
+        return time.monotonic()
+
+
+# ------------------------------------------------------------------ histograms
+
+class Histogram:
+    """Log-spaced, preallocated: recording is O(1) with no allocation (safe inside the cycle)."""
+
+    LO, HI, BINS = 1e-7, 10.0, 400
+
+    def __init__(self, name: str):
+        self.name = name
+        self.counts = np.zeros(self.BINS + 2, dtype=np.int64)
+        self._scale = self.BINS / math.log(self.HI / self.LO)
+        self._log_lo = math.log(self.LO)
+        self.max = 0.0
+        self.n = 0
+        self.total = 0.0
+
+    def add(self, x: float) -> None:
+        if x <= self.LO:
+            i = 0
+        else:
+            i = int((math.log(x) - self._log_lo) * self._scale) + 1
+            if i > self.BINS:
+                i = self.BINS + 1
+        self.counts[i] += 1
+        self.n += 1
+        self.total += x
+        if x > self.max:
+            self.max = x
+
+    def percentile(self, p: float) -> float:
+        if self.n == 0:
+            return math.nan
+        target = p / 100.0 * self.n
+        c = np.cumsum(self.counts)
+        i = int(np.searchsorted(c, target))
+        if i == 0:
+            return self.LO
+        upper = self.LO * math.exp(i / self._scale)
+        return min(upper, self.max)
+
+    def summary(self) -> dict[str, float]:
+        return {"p50": self.percentile(50), "p99": self.percentile(99), "p99.9": self.percentile(99.9),
+                "max": self.max, "mean": self.total / self.n if self.n else math.nan, "n": self.n}
+
+    def reset(self) -> None:
+        self.counts[:] = 0
+        self.max = 0.0
+        self.n = 0
+        self.total = 0.0
+
+
+PHASES = ("wake", "read", "compute", "write", "cycle")
+
+
+class LoopStats:
+    def __init__(self):
+        self.hist = {p: Histogram(p) for p in PHASES}
+        self.cycles = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.streak = 0
+        self.max_streak = 0
+
+    def summary(self) -> dict:
+        return {"cycles": self.cycles, "overruns": self.overruns, "skipped_periods": self.skipped,
+                "max_overrun_streak": self.max_streak,
+                **{f"{p}_s": self.hist[p].summary() for p in PHASES}}
+
+
+# ------------------------------------------------------------------ real-time settings
+
+@dataclass
+class RtReport:
+    setting: str
+    applied: bool
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.setting}: {'applied' if self.applied else 'refused'} ({self.detail})"
+
+
+def apply_rt_settings(loop_cfg) -> list[RtReport]:
+    """Apply the optional real-time settings for the calling thread; report each, never silently."""
+    out: list[RtReport] = []
+    if loop_cfg.rt_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(loop_cfg.rt_priority))
+            out.append(RtReport("SCHED_FIFO", True, f"priority {loop_cfg.rt_priority}"))
+        except (OSError, AttributeError) as exc:
+            out.append(RtReport("SCHED_FIFO", False, f"{exc}; grant CAP_SYS_NICE or LimitRTPRIO"))
+    if loop_cfg.cpu_affinity is not None:
+        try:
+            os.sched_setaffinity(0, set(loop_cfg.cpu_affinity))
+            out.append(RtReport("cpu_affinity", True, f"CPUs {sorted(loop_cfg.cpu_affinity)}"))
+        except (OSError, AttributeError, ValueError) as exc:
+            out.append(RtReport("cpu_affinity", False, str(exc)))
+    if loop_cfg.lock_memory:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
+                err = ctypes.get_errno()
+                raise OSError(err, os.strerror(err))
+            out.append(RtReport("mlockall", True, "MCL_CURRENT|MCL_FUTURE"))
+        except OSError as exc:
+            out.append(RtReport("mlockall", False, f"{exc}; raise LimitMEMLOCK"))
+    if loop_cfg.gc == "freeze":
+        gc.collect()
+        gc.freeze()
+        out.append(RtReport("gc", True, "collected and frozen; generation-0 collections still run"))
+    elif loop_cfg.gc == "disable":
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        out.append(RtReport("gc", True, "disabled while running"))
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(loop_cfg.switch_interval)
+    out.append(RtReport("switch_interval", True, f"{loop_cfg.switch_interval * 1e3:g} ms (was {old * 1e3:g} ms)"))
+    return out
+
+
+def restore_rt_settings(loop_cfg) -> None:
+    if loop_cfg.gc == "disable":
+        gc.enable()
+    if loop_cfg.gc in ("freeze", "disable"):
+        gc.unfreeze()
+    sys.setswitchinterval(0.005)
