@@ -132,6 +132,7 @@ class FrictionConfig:
 class SensorConfig:
     location: Literal["joint", "motor"] = spec("joint", doc="where the encoder measures position")
     bits: int | None = spec(None, in_range(1, 32, False, False), doc="encoder counts per revolution = 2^bits; null = ideal")
+    resolution_rad: float | None = spec(None, positive(), doc="position step at the joint [rad] (instead of bits)")
     noise_std: Vec = spec(0.0, nonneg(), doc="position noise standard deviation [rad]")
     delay_periods: int = spec(0, (lambda v: v >= 0, "must be >= 0"), doc="measurement delay [periods]")
 
@@ -151,6 +152,7 @@ class PlantConfig:
     sensor: SensorConfig = spec(SensorConfig())
     actuator: ActuatorConfig = spec(ActuatorConfig())
     substeps: int = spec(5, in_range(1, 1000, False, False), doc="RK4 sub-steps per control period")
+    brakes: bool = spec(True, doc="simulated drives hold the motor with a brake while they produce no torque")
 
 
 @dataclass(frozen=True)
@@ -264,6 +266,8 @@ class LoopConfig:
     clock: Literal["lockstep", "realtime"] = spec("realtime", doc="simulated lockstep or wall clock")
     wake: Literal["sleep", "spin"] = spec("sleep", doc="sleep to the deadline, or sleep to deadline - margin then spin")
     spin_margin: float = spec(0.0002, nonneg(), doc="spin margin before the deadline [s]")
+    read_wait: float = spec(0.3, in_range(0, 0.9, lo_open=False, hi_open=False),
+                            doc="wait up to this fraction of a period for fresh feedback (wall clock only)")
     overrun_policy: Literal["count", "skip", "fault"] = spec("skip", doc="what an overrun does")
     overrun_fault_after: int = spec(10, (lambda v: v >= 1, "must be >= 1"), doc="consecutive overruns before a fault")
     rt_priority: int | None = spec(None, in_range(1, 99, False, False), doc="SCHED_FIFO priority; null = leave")

@@ -119,11 +119,12 @@ class Differentiator:
         self.acc_filter.reset(qdd)
         self.qd, self.qdd = qd, qdd
 
-    def update(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def update(self, q: np.ndarray, dt: np.ndarray | float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """dt: the measured time since the last sample (per joint), where it differs from T."""
         if self._q is None:
             self.reset(q)
             return self.qd, self.qdd
-        inv_t = 1.0 / self.period
+        inv_t = 1.0 / self.period if dt is None else 1.0 / dt
         qd = self.vel_filter((q - self._q) * inv_t)
         qdd = self.acc_filter((qd - self._qd) * inv_t)
         self._q = np.array(q, dtype=float)

@@ -95,15 +95,20 @@ class ControlLoop:
         self.err_sum2, self.err_sum2_after = np.zeros(self.n), np.zeros(self.n)
         self.err_max, self.err_max_after = np.zeros(self.n), np.zeros(self.n)
         self.err_n = self.err_n_after = 0
+        self.extrapolated = 0
+        self._last_sample: np.ndarray | None = None
+        self.read_wait = run.loop.read_wait * self.T if run.loop.clock == "realtime" else 0.0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         """Bring up and enable the drives with zero torque, then start the controller bumplessly."""
         self.session.bring_up(self.drivers)
         self.state = "enabled"
-        self._begin(self.clock.now())
 
-    def _begin(self, now: float) -> None:
+    def begin(self, now: float | None = None) -> None:
+        """Anchor the schedule and start the controller from the measured state (bumpless)."""
+        now = self.clock.now() if now is None else now
+        self.session.poll()
         q = self._positions()
         self.q = q.copy()
         self.diff.reset(q)
@@ -115,7 +120,19 @@ class ControlLoop:
         self.ctrl.reset(Measurement(q, self.diff.qd, self.diff.qdd, self.tau.copy()), self.ref, self.tau.copy())
         self._frames_seen = np.array([d.feedback.frames for d in self.drivers])
         self._stale[:] = 0
+        self._last_sample = None
         self.state = "running"
+
+    def _wait_fresh(self, until: float) -> None:
+        """Bounded wait for every joint's next feedback frame (hardware and real-time sim only)."""
+        clock = self.clock
+        while clock.now() < until:
+            if all(d.feedback.frames != self._frames_seen[i] for i, d in enumerate(self.drivers)):
+                return
+            for io in self.buses.values():
+                msg = io.bus.recv(0.0001)
+                if msg is not None:
+                    io.dispatch(msg, clock.now())
 
     def _estimation(self, est):
         return dataclasses.replace(est, tde_delay=est.tde_delay + self.feedback_delay)
@@ -188,6 +205,8 @@ class ControlLoop:
                 d, exc = io.protocol_errors[0]
                 io.protocol_errors.clear()
                 self.safety.trip(BAD_FEEDBACK, d.joint, str(exc), self.k, t)
+        if self.read_wait > 0:
+            self._wait_fresh(now + self.read_wait)
         for i, d in enumerate(self.drivers):
             d.supervise(now)
             if d.fault is not None:
@@ -203,11 +222,27 @@ class ControlLoop:
             self.safety.trip(STALE_FEEDBACK, j, f"no fresh frame for {self._stale[j]} cycles (limit "
                              f"{self.run_cfg.safety.feedback_timeout_cycles})", self.k, t)
         q = self._positions()
+        stale = self._stale > 0
+        if stale.any() and self.safety.fault is None:
+            # Ride through a missing frame: extrapolate instead of differentiating a repeated
+            # sample (which reads as zero velocity, then a double step: a spike in qdd and Nhat).
+            q = np.where(stale, self.q + self.qd * T * self._stale, q)
+            self.extrapolated += int(stale.sum())
         t_est = time.perf_counter()
         # ---- estimate + control + safety
         finite = bool(np.isfinite(q).all())
         if finite:
-            qd, qdd = self.diff.update(q)
+            # Differentiate over the samples' own spacing (their frame timestamps): on the wall
+            # clock a late wake or a late frame puts them further apart, or closer, than T.
+            stamps = np.array([d.feedback.sample_time for d in self.drivers])
+            dt = None
+            if self._last_sample is not None:
+                gap = np.where(stale, T, stamps - self._last_sample)
+                if np.any(np.abs(gap - T) > 0.05 * T):
+                    dt = np.minimum(np.maximum(gap, 0.2 * T), 10 * T)
+            qd, qdd = self.diff.update(q, dt)
+            self._last_sample = stamps if self._last_sample is None else np.where(stale, self._last_sample + T,
+                                                                                  stamps)
         if self.safety.fault is None:
             ref = self.safety.clamp_reference(self.traj.sample(t))
             self.safety.check_state(q, qd if finite else q, ref, self.k, t)
@@ -298,7 +333,7 @@ class ControlLoop:
         self._fault_cycle = self.safe_since_cycle = None
         self.ctrl = self._make(self.controller_cfg)
         self.stats.streak = 0
-        self._begin(self.clock.now())
+        self.state = "enabled"
         log.warning("fault %s reset; motion resumes from the measured position", cause)
         return f"reset {cause}"
 
@@ -351,6 +386,11 @@ class ControlLoop:
         self.rt_reports = apply_rt_settings(self.run_cfg.loop)
         for r in self.rt_reports:
             (log.info if r.applied else log.warning)("real-time setting %s", r)
+        # Start (or re-anchor) only now: applying the settings (gc.collect) takes milliseconds.
+        if self.state == "enabled":
+            self.begin()
+        else:
+            self.t0 = self.clock.now() - self.k * self.T
         try:
             end = None if cycles is None else self.k + cycles
             while not self._stop.is_set() and (end is None or self.k < end):

@@ -50,6 +50,7 @@ class Feedback:
     velocity: float = math.nan      # rad/s (nan if the protocol does not report it)
     torque: float = math.nan        # N m at the joint (nan if not reported)
     stamp: float = -math.inf        # clock time of the newest position frame
+    sample_time: float = -math.inf  # the frame's own timestamp (bus receive time), for differentiation
     frames: int = 0                 # position frames received
 
 

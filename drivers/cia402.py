@@ -173,6 +173,7 @@ class Cia402Driver(Driver):
                 fb.position = self.units.joint_angle(pos * self.rad_per_count)
                 fb.torque = self.units.joint_torque(trq / 1000.0 * self.rated)
                 fb.stamp = now
+                fb.sample_time = msg.timestamp or now
                 fb.frames += 1
             elif cob == TPDO2:
                 if len(data) != 4:
@@ -231,6 +232,10 @@ class Cia402Driver(Driver):
     def safe_frames(self) -> list[can.Message]:
         # Quick stop, then disable voltage; each is applied at a SYNC (sent by the bus).
         return self.control(CW_QUICK_STOP) + self.control(CW_DISABLE_VOLTAGE)
+
+    def position_resolution(self) -> float:
+        """Position step at the joint [rad] that the protocol can carry."""
+        return 2 * math.pi / (self.cfg.cia402.counts_per_rev * self.cfg.gear_ratio)
 
     def frames_per_cycle(self) -> list[int]:
         out = [4, 8]  # RPDO1 out, TPDO1 in

@@ -125,6 +125,7 @@ class MitDriver(Driver):
         fb.velocity = self.units.joint_velocity(v)
         fb.torque = self.units.joint_torque(t)
         fb.stamp = now
+        fb.sample_time = msg.timestamp or now
         fb.frames += 1
         self.replies += 1
         self.temperature = temp
@@ -145,6 +146,10 @@ class MitDriver(Driver):
 
     def safe_frames(self) -> list[can.Message]:
         return self.zero_command() + self.exit()
+
+    def position_resolution(self) -> float:
+        """Position step at the joint [rad] that the protocol can carry."""
+        return 2 * self.r.p / 65535 / self.cfg.gear_ratio
 
     def frames_per_cycle(self) -> list[int]:
         return [8, 8]  # command out, reply in (8 covers the newer firmware)

@@ -111,6 +111,7 @@ class OdriveDriver(Driver):
                 fb.position = self.units.joint_angle(pos * TWO_PI)
                 fb.velocity = self.units.joint_velocity(vel * TWO_PI)
                 fb.stamp = now
+                fb.sample_time = msg.timestamp or now
                 fb.frames += 1
         except ProtocolError as exc:
             self.frames_rejected += 1
@@ -138,6 +139,10 @@ class OdriveDriver(Driver):
 
     def safe_frames(self) -> list[can.Message]:
         return self.command(0.0) + self.set_axis_state(AXIS_IDLE)
+
+    def position_resolution(self) -> float:
+        """Position step at the joint [rad] that the protocol can carry."""
+        return 0.0  # float32 turns: far below any encoder here
 
     def frames_per_cycle(self) -> list[int]:
         # torque command out; encoder estimates in at >= 1 kHz; heartbeat amortised (not per cycle)

@@ -50,18 +50,20 @@ class BusIO:
             if msg is None:
                 break
             n += 1
-            self.received += 1
-            for d in self.drivers:
-                if d.owns(msg):
-                    try:
-                        d.handle(msg, now)
-                    except ProtocolError as exc:
-                        self.rejected += 1
-                        self.protocol_errors.append((d, exc))
-                    break
-            else:
-                self.unowned += 1
+            self.dispatch(msg, now)
         return n
+
+    def dispatch(self, msg: can.Message, now: float) -> None:
+        self.received += 1
+        for d in self.drivers:
+            if d.owns(msg):
+                try:
+                    d.handle(msg, now)
+                except ProtocolError as exc:
+                    self.rejected += 1
+                    self.protocol_errors.append((d, exc))
+                return
+        self.unowned += 1
 
     def send(self, msgs: Iterable[can.Message]) -> bool:
         ok = True
@@ -119,8 +121,7 @@ class Session:
 
     def _keepalive(self) -> None:
         for d in self._armed:
-            if d.protocol != "cia402":
-                self.io_of(d).send(d.command(0.0))
+            self.io_of(d).send(d.command(0.0))     # CiA 402: an RPDO per SYNC, or the drive times out
 
     # ------------------------------------------------------------------ CiA 402
     def sdo(self, d: C.Cia402Driver, index: int, sub: int, value: int | None = None, size: int = 4) -> int | None:
@@ -151,17 +152,22 @@ class Session:
         io.send([C.nmt_message(C.NMT_START, d.node_id)])
         self.wait(lambda: d.nmt_state == "OPERATIONAL", f"{d.joint}: NMT operational")
         for cw, target in ((C.CW_FAULT_RESET, None), (C.CW_SHUTDOWN, "READY TO SWITCH ON"),
-                           (C.CW_SWITCH_ON, "SWITCHED ON"), (C.CW_ENABLE, "OPERATION ENABLED")):
-            def step(cw=cw):
-                io.send(d.control(cw))
-                io.sync()
-            step()
-            if target:
-                self.wait(lambda t=target: d.state == t, f"{d.joint}: 402 state {target} "
-                          f"(statusword 0x{d.statusword:04X})", repeat=step)
-            else:
-                self.wait(lambda: d.state not in ("FAULT", "UNKNOWN"), f"{d.joint}: fault reset", repeat=step)
-                d.clear_fault()
+                           (C.CW_SWITCH_ON, "SWITCHED ON")):
+            self._cia402_step(d, cw, target)
+
+    def _cia402_step(self, d: C.Cia402Driver, cw: int, target: str | None) -> None:
+        io = self.io_of(d)
+
+        def step():
+            io.send(d.control(cw))
+            io.sync()
+        step()
+        if target:
+            self.wait(lambda: d.state == target, f"{d.joint}: 402 state {target} "
+                      f"(statusword 0x{d.statusword:04X})", repeat=step)
+        else:
+            self.wait(lambda: d.state not in ("FAULT", "UNKNOWN"), f"{d.joint}: fault reset", repeat=step)
+            d.clear_fault()
 
     # ------------------------------------------------------------------ MIT
     def _mit_up(self, d: M.MitDriver) -> None:
@@ -169,9 +175,6 @@ class Session:
         n0 = d.replies
         io.send(d.zero_command())           # a zero command first: the motor replays its last one on enable
         self.wait(lambda: d.replies > n0, f"{d.joint}: MIT motor {d.node_id} reply to a zero command")
-        n0 = d.replies
-        io.send(d.enter())
-        self.wait(lambda: d.replies > n0, f"{d.joint}: MIT motor {d.node_id} enter motor mode")
         if d.fault:
             raise BringupError(f"{d.joint}: {d.fault.reason}")
 
@@ -179,11 +182,8 @@ class Session:
     def _odrive_up(self, d: O.OdriveDriver) -> None:
         io = self.io_of(d)
         self.wait(lambda: d.heartbeats > 0, f"{d.joint}: ODrive node {d.node_id} heartbeat")
-        io.send(d.clear_errors() + d.set_controller_mode() + d.command(0.0) + d.set_axis_state(O.AXIS_CLOSED_LOOP))
+        io.send(d.clear_errors() + d.set_controller_mode() + d.command(0.0))
         d.clear_fault()
-        self.wait(lambda: d.axis_state == O.AXIS_CLOSED_LOOP and d.axis_error == 0,
-                  f"{d.joint}: ODrive node {d.node_id} CLOSED_LOOP_CONTROL (state {d.axis_state}, "
-                  f"error {O.error_names(d.axis_error)})", repeat=lambda: io.send(d.command(0.0)))
 
     # ------------------------------------------------------------------ all
     def bring_up(self, drivers: Iterable[Driver]) -> None:
@@ -191,9 +191,13 @@ class Session:
         drivers = list(drivers)
         self._armed = []
         try:
+            # Prepare every drive without producing torque (brakes stay engaged) ...
             for d in drivers:
                 {"cia402": self._cia402_up, "mit": self._mit_up, "odrive": self._odrive_up}[d.protocol](d)
-                self._armed.append(d)
+            # ... then enable them all in the same cycle, so no joint hangs on zero torque for
+            # the time another drive takes to come up.
+            self._armed = list(drivers)
+            self._enable(drivers)
             self.wait(lambda: all(math.isfinite(d.feedback.position) for d in drivers), "first feedback",
                       repeat=lambda: self._cycle_zero(drivers))
             for d in drivers:
@@ -202,6 +206,38 @@ class Session:
         except Exception:
             self.shutdown(drivers)
             raise
+
+    def _enable(self, drivers: list[Driver]) -> None:
+        for io in self.buses.values():
+            frames = []
+            for d in drivers:
+                if d not in io.drivers:
+                    continue
+                if d.protocol == "cia402":
+                    frames += d.control(C.CW_ENABLE)
+                elif d.protocol == "mit":
+                    frames += d.enter()
+                else:
+                    frames += d.set_axis_state(O.AXIS_CLOSED_LOOP)
+            io.send(frames)
+            io.sync()
+
+        def enabled(d: Driver) -> bool:
+            if d.protocol == "cia402":
+                return d.state == "OPERATION ENABLED"
+            if d.protocol == "mit":
+                return d.replies > 0 and d.fault is None
+            return d.axis_state == O.AXIS_CLOSED_LOOP and d.axis_error == 0
+
+        def why() -> str:
+            return ", ".join(f"{d.joint}: {getattr(d, 'state', None) or getattr(d, 'axis_state', '?')}"
+                             for d in drivers if not enabled(d))
+
+        self.wait(lambda: all(enabled(d) for d in drivers), f"enable ({why()})",
+                  repeat=lambda: self._cycle_zero(drivers))
+        for d in drivers:
+            if d.fault is not None:
+                raise BringupError(str(d.fault))
 
     def _cycle_zero(self, drivers) -> None:
         for io in self.buses.values():

@@ -103,7 +103,8 @@ class Plant:
         self.tau_quant = np.zeros((B, n))
         for i, s in enumerate(sensors or []):
             self.sensor_motor[i] = s.location == "motor"
-            self.resolution[i] = 0.0 if s.bits is None else 2 * math.pi / 2**s.bits
+            self.resolution[i] = (s.resolution_rad if s.resolution_rad is not None
+                                  else 0.0 if s.bits is None else 2 * math.pi / 2**s.bits)
             self.noise[i] = s.noise_std
             self.delay = max(self.delay, s.delay_periods)
         for i, a in enumerate(actuators or []):
@@ -224,6 +225,11 @@ class Plant:
     def apply(self, tau: np.ndarray) -> None:
         """Set the torque held over the next period (after the actuator model)."""
         self.tau[:] = self.actuate(tau)
+
+    def advance_substeps(self, m: int) -> None:
+        """Integrate m RK4 sub-steps of h under the held torque, in one kernel call."""
+        kernels.rk4_period(self.x, self.tau, self.dist, self.t, self.h, m, self.p.joint, self.p.link, self.p.model)
+        self.t += m * self.h
 
     def advance(self) -> None:
         """Integrate one period under the held torque."""

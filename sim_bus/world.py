@@ -7,6 +7,7 @@ twins on it. Time advances either in lockstep (the control loop's clock calls
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -38,13 +39,19 @@ class SimRobot:
     def __init__(self, robot: RobotConfig, case: CaseConfig | None = None, period: float = 0.001,
                  realtime: bool = False, seed: int | None = None):
         self.robot = robot
-        self.period = float(period)
         self.realtime = realtime
+        # In real time the world steps at the RK4 sub-step and catches up to the wall clock on
+        # every frame, so a drive samples and applies torque "now", as hardware does; stepping
+        # whole control periods instead puts up to a period of random delay into the loop.
+        self.control_period = float(period)
+        self.period = float(period) / robot.plant.substeps if realtime else float(period)
         self.lock = threading.RLock()
         self.t = 0.0
         self.k = 0
         n = robot.n_joints
-        self.plant = Plant.from_config(robot.plant, n, period, seed=case.seed if case and seed is None else (seed or 0))
+        plant_cfg = dataclasses.replace(robot.plant, substeps=1) if realtime else robot.plant
+        self.plant = Plant.from_config(plant_cfg, n, self.period,
+                                       seed=case.seed if case and seed is None else (seed or 0))
         if case is not None:
             self.plant.set_disturbance(case.disturbance)
             init = case.initial
@@ -61,6 +68,8 @@ class SimRobot:
             twin = TWINS[j.driver.protocol](j, self._sender(ch))
             self.twins.append(twin)
             self.twins_on[ch].append(twin)
+        self.brakes = robot.plant.brakes
+        self._hold: list[float | None] = [None] * n
         self.frame_hooks: list[Callable[[str, can.Message], can.Message | None]] = []  # fault injection
         self._meas = self.plant.measure()[0].copy()
         self._thread: threading.Thread | None = None
@@ -110,6 +119,8 @@ class SimRobot:
     def deliver(self, channel: str, msg: can.Message, sender) -> None:
         """A frame sent by an endpoint on `channel`: to the other endpoints and to the twins."""
         with self.lock:
+            if self.realtime and self._thread is not None:
+                self.advance_to(time.monotonic() - self._t0)
             msg = can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                               dlc=msg.dlc, timestamp=self.now(), channel=channel)
@@ -131,19 +142,45 @@ class SimRobot:
                 self.endpoints[channel].remove(endpoint)
 
     # ------------------------------------------------------------ time
-    def step(self) -> None:
-        """One period: the twins' torques act on the plant, then the twins see the new state."""
+    def step(self, m: int = 1) -> None:
+        """m periods: the twins' torques act on the plant, then the twins see the new state."""
         with self.lock:
             tau = np.array([tw.joint_torque() for tw in self.twins])
-            self.plant.step(tau)
-            self.k += 1
+            self.plant.apply(tau)
+            if m == 1:
+                self.plant.advance()
+            else:
+                self.plant.advance_substeps(m * self.plant.substeps)
+            if self.brakes:
+                self._apply_brakes()
+            self.k += m
             self.t = self.k * self.period
             self._meas = self.plant.measure()[0].copy()
             qd = self.plant.qd[0]
             for i, tw in enumerate(self.twins):
                 tw.on_period(self.t, float(self._meas[i]), float(qd[i]))
 
+    def _apply_brakes(self) -> None:
+        """A motor-side holding brake per joint, engaged while its drive produces no torque."""
+        n = self.plant.n
+        for i, tw in enumerate(self.twins):
+            if tw.torque_enabled:
+                self._hold[i] = None
+                continue
+            if self._hold[i] is None:
+                self._hold[i] = float(self.plant.x[0, i])
+            self.plant.x[0, i] = self._hold[i]
+            self.plant.x[0, n + i] = 0.0
+
     def advance_to(self, t: float) -> None:
+        if self.realtime:
+            # catch up in one kernel call: per-step Python overhead would contend for the GIL
+            m = int((t - self.t) / self.period + 0.5)
+            per = int(round(self.control_period / self.period))
+            while m > 0:          # at most one control period per call: brakes act between calls
+                self.step(min(m, per))
+                m -= per
+            return
         while self.t < t - 0.5 * self.period:
             self.step()
 
@@ -151,23 +188,25 @@ class SimRobot:
         """Real time: step the plant on the wall clock in a thread (absolute deadlines)."""
         if self._thread is not None:
             return
-        self.realtime = True
+        if not self.realtime:
+            raise RuntimeError("construct the SimRobot with realtime=True to run it on the wall clock")
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"sim-{self.robot.name}", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        t0 = time.monotonic() - self.t
-        k = self.k
+        self._t0 = time.monotonic() - self.t
+        per = int(round(self.control_period / self.period))
         while not self._stop.is_set():
-            k += 1
-            deadline = t0 + k * self.period
+            # wake once per control period; frames in between catch the plant up themselves
+            deadline = self._t0 + (self.k + per) * self.period
             delay = deadline - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            elif delay < -self.period:
+            elif delay < -self.control_period:
                 self.overruns += 1
-            self.step()
+            with self.lock:
+                self.advance_to(time.monotonic() - self._t0)
 
     def stop(self) -> None:
         self._stop.set()

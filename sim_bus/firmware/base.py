@@ -33,6 +33,11 @@ class Twin:
             self.frames_out += 1
             self._send(msg)
 
+    @property
+    def torque_enabled(self) -> bool:
+        """True while the drive produces torque (its holding brake, if any, is released)."""
+        raise NotImplementedError  # pragma: no cover
+
     def joint_torque(self) -> float:
         return self.units.joint_torque(self.torque_motor)
 

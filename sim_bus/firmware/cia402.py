@@ -70,6 +70,10 @@ def od_table(node: int, rated_mnm: int) -> dict[tuple[int, int], list]:
 class Cia402Twin(Twin):
     protocol = "cia402"
 
+    @property
+    def torque_enabled(self) -> bool:
+        return self.state == "OPERATION ENABLED"
+
     def __init__(self, joint, send):
         super().__init__(joint, send)
         o = self.cfg.cia402

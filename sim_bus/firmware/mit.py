@@ -19,6 +19,10 @@ from .base import Twin
 class MitTwin(Twin):
     protocol = "mit"
 
+    @property
+    def torque_enabled(self) -> bool:
+        return self.motor_mode
+
     def __init__(self, joint, send, timeout_cycles: int = 0, eight_byte_reply: bool = True):
         super().__init__(joint, send)
         o = self.cfg.mit

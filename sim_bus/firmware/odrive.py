@@ -17,6 +17,10 @@ from .base import Twin
 class OdriveTwin(Twin):
     protocol = "odrive"
 
+    @property
+    def torque_enabled(self) -> bool:
+        return self.state == P.AXIS_CLOSED_LOOP
+
     def __init__(self, joint, send):
         super().__init__(joint, send)
         o = self.cfg.odrive
