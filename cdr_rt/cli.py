@@ -68,6 +68,36 @@ def _run(args) -> int:
     return compare_main([str(CONFIGS / "cases" / "case1.yaml")], ["pid_nftsm"], None, None, None)
 
 
+def _probe(args) -> int:
+    import can
+
+    from drivers.probe import probe
+
+    iface, _, chan = args.bus.partition(":")
+    kwargs = {}
+    for opt in args.option:
+        k, _, v = opt.partition("=")
+        kwargs[k] = int(v) if v.isdigit() else v
+    if iface == "cdr_sim" and args.sim:
+        kwargs.update(config=args.sim, realtime=True)
+    try:
+        bus = can.Bus(interface=iface, channel=chan, **kwargs)
+    except (can.CanError, OSError, ValueError) as exc:
+        print(f"error: cannot open bus {args.bus}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        ids = [int(x, 0) for x in args.mit_ids.split(",")] if args.mit_ids else []
+        found = probe(bus, args.listen, ids)
+    finally:
+        bus.shutdown()
+    if not found:
+        print(f"no drive answered on {args.bus}")
+        return 1
+    for f in found:
+        print(f)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="cdr-rt", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -90,6 +120,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--no-markdown", action="store_true", help="do not rewrite BENCHMARKS.md")
     p.set_defaults(func=_bench)
+
+    p = sub.add_parser("probe", help="list the drives that answer on a bus")
+    p.add_argument("--bus", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:can0 or cdr_sim:paper-2dof")
+    p.add_argument("--option", action="append", default=[], help="bus option KEY=VALUE (host, port, bitrate)")
+    p.add_argument("--sim", default=None, help="with cdr_sim: start the simulated robot of this run file")
+    p.add_argument("--mit-ids", default="", help="MIT motor ids to query (their ids overlap ODrive node 0)")
+    p.add_argument("--listen", type=float, default=0.5, help="seconds to listen for heartbeats")
+    p.set_defaults(func=_probe)
 
     p = sub.add_parser("run", help="run the controller (default: paper robot, simulated, case 1)")
     p.add_argument("config", nargs="?")

@@ -173,6 +173,10 @@ class Session:
     def _mit_up(self, d: M.MitDriver) -> None:
         io = self.io_of(d)
         n0 = d.replies
+        io.send(d.exit())                   # a known state; leaving motor mode clears a latched error
+        self.wait(lambda: d.replies > n0, f"{d.joint}: MIT motor {d.node_id} reply to exit motor mode")
+        d.clear_fault()
+        n0 = d.replies
         io.send(d.zero_command())           # a zero command first: the motor replays its last one on enable
         self.wait(lambda: d.replies > n0, f"{d.joint}: MIT motor {d.node_id} reply to a zero command")
         if d.fault:
@@ -190,6 +194,8 @@ class Session:
         """Configure and enable every drive with zero torque; on any failure, disable them all."""
         drivers = list(drivers)
         self._armed = []
+        for d in drivers:
+            d.enabled = False          # during bring-up, state changes are expected, not faults
         try:
             # Prepare every drive without producing torque (brakes stay engaged) ...
             for d in drivers:
@@ -208,6 +214,7 @@ class Session:
             raise
 
     def _enable(self, drivers: list[Driver]) -> None:
+        replies0 = {id(d): getattr(d, "replies", 0) for d in drivers}
         for io in self.buses.values():
             frames = []
             for d in drivers:
@@ -226,7 +233,7 @@ class Session:
             if d.protocol == "cia402":
                 return d.state == "OPERATION ENABLED"
             if d.protocol == "mit":
-                return d.replies > 0 and d.fault is None
+                return d.replies > replies0[id(d)] and d.fault is None   # answered the enter frame
             return d.axis_state == O.AXIS_CLOSED_LOOP and d.axis_error == 0
 
         def why() -> str:

@@ -26,3 +26,33 @@ def with_controller(run, name: str):
 
 
 CONTROLLERS = ("pid_nftsm", "wang_nftsm", "van_pid_nftsm", "tde_pd", "pid")
+
+
+RUNS = {"cia402": "default", "mit": "sim_mit", "odrive": "sim_odrive"}
+
+
+def lockstep_run(protocol: str = "cia402", **overrides):
+    """The default run on the given protocol's robot, on the lockstep simulator."""
+    from cdr_rt.config import load_run
+
+    return load_run(CONFIGS / "runs" / f"{RUNS[protocol]}.yaml", {"loop.clock": "lockstep", **overrides})
+
+
+@pytest.fixture
+def launched(request):
+    """launched(protocol, **overrides) -> Launched, closed after the test."""
+    from cdr_rt.launch import launch
+
+    made = []
+
+    def make(protocol="cia402", **overrides):
+        L = launch(lockstep_run(protocol, **overrides))
+        made.append(L)
+        return L
+
+    yield make
+    for L in made:
+        try:
+            L.loop.stop()
+        finally:
+            L.close()

@@ -35,6 +35,7 @@ class MitTwin(Twin):
         self.timeout_cycles = timeout_cycles     # the firmware option that ships disabled on some units
         self._since_cmd = 0
         self.eight_byte = eight_byte_reply
+        self.error_latched = False     # fault injection: an error that does not clear
 
     def inject_fault(self, t: float, code: int = 2) -> None:
         self.error = code
@@ -65,6 +66,7 @@ class MitTwin(Twin):
         elif data == P.EXIT:
             self.motor_mode = False
             self.torque_motor = 0.0
+            self.error = 0 if not self.error_latched else self.error   # the fault condition has passed
         elif data == P.ZERO:
             self.zero = self.motor_angle()
         else:

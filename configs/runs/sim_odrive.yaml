@@ -1,0 +1,10 @@
+# The paper robot on odrive drives, simulated in real time; the proposed controller, case 1.
+robot: ../robots/paper_2dof_odrive.yaml
+controller: ../controllers/pid_nftsm.yaml
+case: ../cases/case1.yaml
+loop:
+  period: 0.001
+  clock: realtime
+safety:
+  reaction: disable
+  fallback: tde_pd
