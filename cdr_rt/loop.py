@@ -29,6 +29,7 @@ from .timing import LoopStats, apply_rt_settings, restore_rt_settings
 from .trajectory import Trajectory
 
 log = logging.getLogger(__name__)
+SAFE_REPEAT_CYCLES = 100
 
 
 class RateLimitedLog:
@@ -112,6 +113,7 @@ class ControlLoop:
         q = self._positions()
         self.q = q.copy()
         self.diff.reset(q)
+        self._q_fresh, self._qd_fresh = q.copy(), np.zeros(self.n)
         self.t0 = now
         self.k = 0
         self.traj.reset()
@@ -224,9 +226,10 @@ class ControlLoop:
         q = self._positions()
         stale = self._stale > 0
         if stale.any() and self.safety.fault is None:
-            # Ride through a missing frame: extrapolate instead of differentiating a repeated
-            # sample (which reads as zero velocity, then a double step: a spike in qdd and Nhat).
-            q = np.where(stale, self.q + self.qd * T * self._stale, q)
+            # Ride through a missing frame: extrapolate from the last fresh sample instead of
+            # differentiating a repeated one (zero velocity, then a double step: a spike in qdd
+            # and Nhat). The feedback watchdog bounds how long this may go on.
+            q = np.where(stale, self._q_fresh + self._qd_fresh * T * self._stale, q)
             self.extrapolated += int(stale.sum())
         t_est = time.perf_counter()
         # ---- estimate + control + safety
@@ -238,9 +241,14 @@ class ControlLoop:
             dt = None
             if self._last_sample is not None:
                 gap = np.where(stale, T, stamps - self._last_sample)
+                # trust a measured spacing between half a period and ten; outside that (a repeat
+                # at start-up, a burst) the nominal period is the better guess
+                gap = np.where((gap >= 0.5 * T) & (gap <= 10 * T), gap, T)
                 if np.any(np.abs(gap - T) > 0.05 * T):
-                    dt = np.minimum(np.maximum(gap, 0.2 * T), 10 * T)
+                    dt = gap
             qd, qdd = self.diff.update(q, dt)
+            self._q_fresh = np.where(stale, self._q_fresh, q)
+            self._qd_fresh = np.where(stale, self._qd_fresh, qd)
             self._last_sample = stamps if self._last_sample is None else np.where(stale, self._last_sample + T,
                                                                                   stamps)
         if self.safety.fault is None:
@@ -300,6 +308,10 @@ class ControlLoop:
             self.session.shutdown(self.drivers)
             self.reaction_done = True
             self.safe_since_cycle = self.k
+        elif (self.k - self.safe_since_cycle) % SAFE_REPEAT_CYCLES == 0:
+            # Keep a disabled robot disabled: a drive that was unreachable, or rebooted, gets
+            # the safe state again when it comes back, instead of replaying its last command.
+            self.session.shutdown(self.drivers)
         self.state = "faulted"
         return np.zeros(self.n)
 

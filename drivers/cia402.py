@@ -237,6 +237,10 @@ class Cia402Driver(Driver):
         """Position step at the joint [rad] that the protocol can carry."""
         return 2 * math.pi / (self.cfg.cia402.counts_per_rev * self.cfg.gear_ratio)
 
+    def torque_resolution(self) -> float:
+        """Torque step at the joint [N m] that the protocol can carry."""
+        return self.rated / 1000.0 * self.cfg.gear_ratio
+
     def frames_per_cycle(self) -> list[int]:
         out = [4, 8]  # RPDO1 out, TPDO1 in
         if self.vel_mapped:

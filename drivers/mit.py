@@ -151,6 +151,10 @@ class MitDriver(Driver):
         """Position step at the joint [rad] that the protocol can carry."""
         return 2 * self.r.p / 65535 / self.cfg.gear_ratio
 
+    def torque_resolution(self) -> float:
+        """Torque step at the joint [N m] that the protocol can carry."""
+        return 2 * self.r.t / 4095 * self.cfg.gear_ratio
+
     def frames_per_cycle(self) -> list[int]:
         return [8, 8]  # command out, reply in (8 covers the newer firmware)
 

@@ -144,6 +144,10 @@ class OdriveDriver(Driver):
         """Position step at the joint [rad] that the protocol can carry."""
         return 0.0  # float32 turns: far below any encoder here
 
+    def torque_resolution(self) -> float:
+        """Torque step at the joint [N m] that the protocol can carry."""
+        return 0.0  # float32 N m
+
     def frames_per_cycle(self) -> list[int]:
         # torque command out; encoder estimates in at >= 1 kHz; heartbeat amortised (not per cycle)
         return [4, 8]

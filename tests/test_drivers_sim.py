@@ -245,3 +245,12 @@ def test_socketcand_roundtrip_and_enable(served):
     finally:
         L.loop.stop()
         L.close()
+
+
+def test_cia402_deaf_drive_stops_by_its_own_life_guard(launched):
+    L = launched("cia402")
+    L.loop.start()
+    tw = L.sims[0].twins[0]
+    tw.deaf = True                      # hears nothing more from the master
+    cycles(L, 150, tau=5.0)
+    assert tw.state == "FAULT" and tw.joint_torque() == 0.0

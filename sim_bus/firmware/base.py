@@ -24,7 +24,9 @@ class Twin:
         self.torque_motor = 0.0      # torque the drive applies, motor side [N m]
         self.q = 0.0                 # measured joint position [rad]
         self.qd = 0.0                # joint velocity [rad/s]
-        self.silent = False          # a drive that stops answering (fault injection)
+        self.silent = False          # fault injection: stops transmitting (still listens)
+        self.deaf = False            # fault injection: stops listening too
+        self.last_rx = 0.0
         self.frames_in = 0
         self.frames_out = 0
 

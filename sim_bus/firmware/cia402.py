@@ -22,6 +22,7 @@ STATUS = {"NOT READY TO SWITCH ON": 0x0000, "SWITCH ON DISABLED": 0x0250, "READY
           "SWITCHED ON": 0x0233, "OPERATION ENABLED": 0x0237, "QUICK STOP ACTIVE": 0x0217,
           "FAULT REACTION ACTIVE": 0x021F, "FAULT": 0x0218}
 RPDO_TIMEOUT_SYNCS = 20
+LIFE_GUARD_S = 0.1
 
 
 def od_table(node: int, rated_mnm: int) -> dict[tuple[int, int], list]:
@@ -127,9 +128,10 @@ class Cia402Twin(Twin):
 
     # ------------------------------------------------------------ frames
     def on_frame(self, msg: can.Message, t: float) -> None:
-        if self.silent:
+        if self.deaf:
             return
         arb, data, n = msg.arbitration_id, bytes(msg.data), self.node_id
+        self.last_rx = t
         if arb == P.NMT:
             self.frames_in += 1
             if len(data) == 2 and data[1] in (0, n):
@@ -304,6 +306,8 @@ class Cia402Twin(Twin):
     # ------------------------------------------------------------ time
     def on_period(self, t: float, q: float, qd: float) -> None:
         super().on_period(t, q, qd)
+        if self.state == "OPERATION ENABLED" and t - self.last_rx > LIFE_GUARD_S:
+            self._enter_fault(0x8130)                    # the master went quiet: life guard error
         hb = self._get(0x1017, 0) / 1000.0
         if hb > 0 and self.nmt != BOOT and t - self._last_hb >= hb - 1e-9:
             self._last_hb = t

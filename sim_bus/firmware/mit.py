@@ -55,7 +55,7 @@ class MitTwin(Twin):
         self.send(message(self.host_id, data))
 
     def on_frame(self, msg: can.Message, t: float) -> None:
-        if self.silent or msg.arbitration_id != self.node_id or len(msg.data) != 8:
+        if self.deaf or msg.arbitration_id != self.node_id or len(msg.data) != 8:
             return
         self.frames_in += 1
         data = bytes(msg.data)

@@ -49,7 +49,7 @@ class OdriveTwin(Twin):
         self.torque_motor = 0.0
 
     def on_frame(self, msg: can.Message, t: float) -> None:
-        if self.silent or msg.is_extended_id:
+        if self.deaf or msg.is_extended_id:
             return
         node, cmd = P.split_id(msg.arbitration_id)
         if node != self.node_id:

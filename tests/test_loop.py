@@ -1,0 +1,321 @@
+"""The control loop, its watchdogs and the safe stop, on the simulated robot."""
+
+import math
+import time
+
+import can
+import numpy as np
+import pytest
+
+from cdr_rt import safety as S
+from cdr_rt.study import simulate, with_overrides
+from drivers import cia402 as C, mit as M, odrive as O
+
+from conftest import lockstep_run
+
+PROTOCOLS = ("cia402", "mit", "odrive")
+
+
+def started(launched, protocol="cia402", **ov):
+    L = launched(protocol, **ov)
+    L.loop.start()
+    L.loop.begin()
+    return L
+
+
+def run_cycles(L, n):
+    for _ in range(n):
+        L.loop.cycle()
+
+
+def in_safe_state(L, reaction):
+    twins = L.sims[0].twins
+    if reaction == "disable":
+        return not any(tw.torque_enabled for tw in twins)
+    return all(abs(tw.joint_torque()) < 0.2 for tw in twins)
+
+
+# ---------------------------------------------------------------- scheduling
+def test_lockstep_n_cycles_take_n_periods(launched):
+    L = started(launched)
+    t0 = L.loop.clock.now()
+    run_cycles(L, 1234)
+    assert L.loop.k == 1234 and L.loop.stats.cycles == 1234
+    # the 1234th cycle woke at t0 + 1233 T exactly: absolute deadlines, no drift
+    assert L.sims[0].t == pytest.approx(t0 + 1233 * L.loop.T, abs=1e-9)
+    assert L.loop.stats.overruns == 0
+
+
+def test_wall_clock_two_seconds_is_2000_cycles(launched):
+    from cdr_rt.launch import launch
+
+    run = lockstep_run("cia402", **{"loop.clock": "realtime", "controller.type": "pid",
+                                    "controller.gains": {"kp": 50.0, "ki": 0.0, "kd": 2.0, "tau_limit": 50.0},
+                                    "controller.estimation": {}})
+    L = launch(run)
+    try:
+        L.loop.start()
+        L.loop.run(duration=2.0)
+        st = L.loop.stats
+        # 2000 periods = the cycles run plus the periods skipped after the overruns it reports
+        assert L.loop.k == 2000 and st.cycles + st.skipped == 2000
+        assert (st.overruns == 0) == (st.skipped == 0) and st.skipped <= 2000 // 2
+        # and the last deadline really was 1999 periods after the first: absolute, no drift
+        assert L.loop.clock.now() - L.loop.t0 >= 1999 * L.loop.T
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+# ---------------------------------------------------------------- watchdogs
+def _spy_commands(L):
+    """A bus spy: every torque command frame on the bus, decoded to joint N m."""
+    seen = []
+    loop = L.loop
+    by_proto = {d.protocol: d for d in loop.drivers}
+
+    def hook(channel, msg):
+        for d in loop.drivers:
+            if d.protocol == "cia402" and msg.arbitration_id == C.RPDO1 + d.node_id and len(msg.data) == 4:
+                _, tq = C.decode_rpdo1(bytes(msg.data))
+                seen.append(d.units.joint_torque(tq / 1000 * d.rated))
+            elif d.protocol == "mit" and msg.arbitration_id == d.node_id and len(msg.data) == 8 \
+                    and bytes(msg.data) not in M.MAGIC:
+                seen.append(d.units.joint_torque(M.unpack_command(bytes(msg.data), d.r)[4]))
+            elif d.protocol == "odrive" and msg.arbitration_id == O.arb_id(d.node_id, O.SET_INPUT_TORQUE):
+                import struct
+                seen.append(d.units.joint_torque(struct.unpack("<f", bytes(msg.data))[0]))
+        return msg
+
+    L.sims[0].frame_hooks.append(hook)
+    return seen
+
+
+def _fault_and_settle(L, cause, cycles_after=5):
+    run_cycles(L, cycles_after)
+    f = L.loop.safety.fault
+    assert f is not None and f.cause == cause, f
+    return f
+
+
+@pytest.mark.parametrize("reaction", ["disable", "zero_torque"])
+def test_feedback_loss_watchdog(launched, reaction):
+    L = started(launched, "cia402", **{"safety.reaction": reaction})
+    run_cycles(L, 50)
+    L.sims[0].twins[0].silent = True
+    for k in range(20):
+        L.loop.cycle()
+        if L.loop.safety.fault:
+            break
+    f = L.loop.safety.fault
+    assert f.cause == S.STALE_FEEDBACK and f.joint == "shoulder"
+    k_fault = L.loop.k
+    run_cycles(L, 2)
+    assert in_safe_state(L, reaction) if reaction == "disable" else \
+        abs(L.sims[0].twins[1].joint_torque()) < 0.2
+    assert L.loop.safe_since_cycle - f.cycle <= 2
+
+
+def _patch(ctrl, attr, fn):
+    orig = getattr(ctrl, attr)
+    setattr(ctrl, attr, lambda *a, **k: fn(orig, *a, **k))
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_nan_from_controller_never_reaches_a_driver(launched, protocol):
+    L = started(launched, protocol)
+    spy = _spy_commands(L)
+    run_cycles(L, 30)
+    calls = {"n": 0}
+
+    def bad(orig, m, r):
+        calls["n"] += 1
+        tau = orig(m, r)
+        return tau * np.nan if calls["n"] > 3 else tau
+
+    _patch(L.loop.ctrl, "update", bad)
+    run_cycles(L, 10)
+    f = L.loop.safety.fault
+    assert f.cause == S.NONFINITE_TORQUE
+    assert L.loop.safe_since_cycle - f.cycle <= 2 and in_safe_state(L, "disable")
+    lim = L.loop.safety.tau_max.max() + 0.2
+    assert spy and all(math.isfinite(t) and abs(t) <= lim for t in spy)
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_torque_over_the_limit_is_clamped_or_faults(launched, protocol):
+    L = started(launched, protocol)
+    spy = _spy_commands(L)
+    run_cycles(L, 20)
+    lim = L.loop.safety.tau_max
+    _patch(L.loop.ctrl, "update", lambda orig, m, r: orig(m, r) * 0 + lim * 1.5)   # over: clamped
+    run_cycles(L, 5)
+    assert L.loop.safety.fault is None and np.all(L.loop.safety.clamped >= 5)
+    _patch(L.loop.ctrl, "update", lambda orig, m, r: orig(m, r) * 0 + lim * 10)     # far out of range: fault
+    run_cycles(L, 5)
+    assert L.loop.safety.fault.cause == S.TORQUE_RANGE
+    step = max(d.torque_resolution() for d in L.loop.drivers)
+    assert all(abs(t) <= lim.max() + step for t in spy)
+
+
+def test_gain_out_of_bounds_is_a_fault(launched):
+    L = started(launched, "cia402")
+    run_cycles(L, 20)
+    L.loop.ctrl.k3hat = L.loop.ctrl.k3hat * 0 + 1e3
+
+    def keep(orig, *a):
+        out = orig(*a)
+        L.loop.ctrl.k3hat = L.loop.ctrl.k3hat * 0 + 1e3    # as if a bug pushed it out
+        return out
+
+    _patch(L.loop.ctrl, "update", keep)
+    run_cycles(L, 3)
+    f = L.loop.safety.fault
+    assert f.cause == S.GAIN_BOUNDS and "k3hat" in f.detail
+    run_cycles(L, 2)
+    assert in_safe_state(L, "disable")
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_driver_fault_reaches_safe_state(launched, protocol):
+    L = started(launched, protocol)
+    run_cycles(L, 30)
+    L.sims[0].twins[0].inject_fault(L.sims[0].t)
+    for _ in range(40):
+        L.loop.cycle()
+        if L.loop.safety.fault:
+            break
+    f = L.loop.safety.fault
+    assert f.cause == S.DRIVER_FAULT and f.joint == "shoulder"
+    run_cycles(L, 2)
+    assert L.loop.safe_since_cycle - f.cycle <= 2 and in_safe_state(L, "disable")
+
+
+def test_overrun_streak_fault(launched):
+    L = started(launched, "cia402", **{"loop.overrun_policy": "fault", "loop.overrun_fault_after": 3})
+    run_cycles(L, 10)
+    clock = L.loop.clock
+    real = clock.sleep_until
+
+    def late(deadline):                       # a CPU hog: every wake 1.5 periods late
+        return real(deadline) + 1.5 * L.loop.T
+
+    clock.sleep_until = late
+    run_cycles(L, 3)
+    assert L.loop.safety.fault.cause == S.OVERRUN and L.loop.stats.max_streak >= 3
+    clock.sleep_until = real
+    run_cycles(L, 2)
+    assert in_safe_state(L, "disable")
+
+
+def test_overrun_skip_policy_skips_missed_periods(launched):
+    L = started(launched, "cia402", **{"loop.overrun_policy": "skip"})
+    clock = L.loop.clock
+    real = clock.sleep_until
+    clock.sleep_until = lambda d: real(d) + 3.2 * L.loop.T
+    L.loop.cycle()
+    clock.sleep_until = real
+    assert L.loop.stats.overruns == 1 and L.loop.stats.skipped == 3 and L.loop.k == 4
+
+
+def test_tracking_error_and_position_limits(launched):
+    L = started(launched, "cia402", **{"robot.joints.0.limits.tracking_error_deg": 0.05})
+    run_cycles(L, 300)
+    assert L.loop.safety.fault.cause == S.TRACKING_ERROR and L.loop.safety.fault.joint == "shoulder"
+    L2 = started(launched, "odrive", **{"robot.joints.1.limits.position_min_deg": -0.1,
+                                        "robot.joints.1.limits.soft_margin_deg": 0.0})
+    run_cycles(L2, 50)
+    assert L2.loop.safety.fault.cause == S.POSITION_LIMIT and L2.loop.safety.fault.joint == "elbow"
+
+
+def test_soft_limit_clamps_the_reference(launched):
+    L = started(launched, "odrive", **{"robot.joints.0.limits.position_max_deg": 15.0,
+                                       "robot.joints.0.limits.soft_margin_deg": 5.0})
+    run_cycles(L, 2000)        # case 1 goes to 40 deg at t = 2 s; the reference stops at 10
+    assert L.loop.safety.fault is None
+    assert L.loop.ref.q[0] == pytest.approx(math.radians(10.0))
+    assert L.loop.safety.ref_clamped[0] > 0 and L.loop.safety.ref_clamped[1] == 0
+
+
+@pytest.mark.parametrize("reaction", ["hold"])
+def test_hold_reaction_holds_position(launched, reaction):
+    L = started(launched, "odrive", **{"safety.reaction": "hold", "robot.joints.0.limits.tracking_error_deg": 0.02})
+    run_cycles(L, 400)
+    f = L.loop.safety.fault
+    assert f is not None and f.cause == S.TRACKING_ERROR
+    q_fault = L.sims[0].q.copy()
+    run_cycles(L, 1000)
+    assert L.loop.holding and L.loop.ctrl.name == "tde_pd"
+    assert np.max(np.abs(L.sims[0].q - q_fault)) < math.radians(2.0)   # held, not fallen
+    assert all(tw.torque_enabled for tw in L.sims[0].twins)
+
+
+def test_no_auto_resume_after_feedback_returns(launched):
+    L = started(launched, "mit")
+    run_cycles(L, 50)
+    tw = L.sims[0].twins[1]
+    tw.silent = True
+    run_cycles(L, 15)
+    assert L.loop.safety.fault.cause == S.STALE_FEEDBACK
+    tw.silent = False                       # the drive comes back
+    run_cycles(L, 300)
+    assert L.loop.safety.fault is not None and L.loop.state == "faulted"
+    assert not any(t.torque_enabled for t in L.sims[0].twins)
+    assert all(t.joint_torque() == 0.0 for t in L.sims[0].twins)
+    # only an explicit reset resumes motion
+    assert L.loop.reset_fault().startswith("reset")
+    L.loop.begin()
+    run_cycles(L, 50)
+    assert L.loop.safety.fault is None and all(t.torque_enabled for t in L.sims[0].twins)
+
+
+def test_unowned_frames_are_counted_and_ignored(launched):
+    L = started(launched, "cia402")
+    bus = can.Bus(interface="cdr_sim", channel="paper-2dof")
+    try:
+        for i in range(20):
+            bus.send(can.Message(arbitration_id=0x123 + i, data=b"\x01\x02", is_extended_id=False))
+        run_cycles(L, 5)
+        assert L.loop.buses["sim0"].unowned >= 20 and L.loop.safety.fault is None
+    finally:
+        bus.shutdown()
+
+
+# ---------------------------------------------------------------- end to end
+def _e2e_rms_after_1s(L, seconds):
+    sim = L.sims[0]
+    s2, n = np.zeros(2), 0
+    for k in range(int(round(seconds / L.loop.T))):
+        L.loop.cycle()
+        if k * L.loop.T >= 1.0:
+            e = L.loop.ref.q - sim.q          # the simulator's true joint position
+            s2 += e * e
+            n += 1
+    assert L.loop.safety.fault is None
+    return np.degrees(np.sqrt(s2 / n))
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_end_to_end_case1_matches_the_study(launched, protocol):
+    """Case 1 through the full CAN loop vs the study runner with the same pipeline.
+
+    The study runner is given what the wire adds: the one-cycle-old feedback of CiA 402 and MIT
+    (sensor delay 1 and TDE delay 2), and the protocol's position and torque steps. Measured
+    RMS after 1 s [deg] (loop / matched study): cia402 0.0876/0.0883, 0.0871/0.0856;
+    odrive 0.0046/0.0056, 0.0049/0.0055; mit 0.180/0.113, 0.097/0.099 (MIT truncates the
+    torque code toward -T_MAX, a bias the study's rounding quantizer does not model).
+    Against the ideal-sensor study (0.0056/0.0055) cia402 and mit are ~16-30x worse.
+    """
+    L = started(launched, protocol)
+    got = _e2e_rms_after_1s(L, 20.0)
+    d = L.loop.drivers[0]
+    run = lockstep_run(protocol)
+    ov = {"robot.plant.sensor.delay_periods": d.feedback_delay,
+          "controller.estimation.tde_delay": 1 + d.feedback_delay}
+    if d.position_resolution():
+        ov["robot.plant.sensor.resolution_rad"] = d.position_resolution()
+    if d.torque_resolution():
+        ov["robot.plant.actuator.quantization"] = d.torque_resolution()
+    want = np.array(simulate(with_overrides(run, ov), record=False).metrics[0]["rms_deg_after_1s"])
+    bound = 0.75 if protocol == "mit" else 0.25
+    assert np.all(np.abs(got - want) <= bound * want), (got, want)
