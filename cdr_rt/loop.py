@@ -207,7 +207,7 @@ class ControlLoop:
                 d, exc = io.protocol_errors[0]
                 io.protocol_errors.clear()
                 self.safety.trip(BAD_FEEDBACK, d.joint, str(exc), self.k, t)
-        if self.read_wait > 0:
+        if self.read_wait > 0 and self.safety.fault is None:
             self._wait_fresh(now + self.read_wait)
         for i, d in enumerate(self.drivers):
             d.supervise(now)
@@ -398,7 +398,11 @@ class ControlLoop:
         self.rt_reports = apply_rt_settings(self.run_cfg.loop)
         for r in self.rt_reports:
             (log.info if r.applied else log.warning)("real-time setting %s", r)
-        # Start (or re-anchor) only now: applying the settings (gc.collect) takes milliseconds.
+        # Enable the drives only now, after the settings (gc.collect takes milliseconds), and
+        # start commanding in the same breath: an enabled drive left without commands falls
+        # (gravity) or trips its own watchdog.
+        if self.state == "configured":
+            self.start()
         if self.state == "enabled":
             self.begin()
         else:

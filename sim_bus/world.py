@@ -72,6 +72,7 @@ class SimRobot:
         self._hold: list[float | None] = [None] * n
         self.frame_hooks: list[Callable[[str, can.Message], can.Message | None]] = []  # fault injection
         self._meas = self.plant.measure()[0].copy()
+        self._warm_up()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0 = time.monotonic()
@@ -80,6 +81,15 @@ class SimRobot:
             tw.on_period(self.t, float(self._meas[self.twins.index(tw)]), float(self.plant.qd[0, self.twins.index(tw)]))
         for tw in self.twins:
             tw.power_on(self.t)
+
+    def _warm_up(self) -> None:
+        """Compile (or load) the numba kernels now, not in the middle of a real-time run."""
+        from . import kernels
+
+        x = self.plant.x.copy()
+        kernels.rk4_period(x, self.plant.tau, self.plant.dist, 0.0, self.plant.h, 1, self.plant.p.joint,
+                           self.plant.p.link, self.plant.p.model)
+        self.plant.accelerations()
 
     # ------------------------------------------------------------ registry
     def register(self) -> "SimRobot":
@@ -119,7 +129,7 @@ class SimRobot:
     def deliver(self, channel: str, msg: can.Message, sender) -> None:
         """A frame sent by an endpoint on `channel`: to the other endpoints and to the twins."""
         with self.lock:
-            if self.realtime and self._thread is not None:
+            if self.realtime and self._thread is not None and self._samples(channel, msg):
                 self.advance_to(time.monotonic() - self._t0)
             msg = can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
@@ -127,6 +137,14 @@ class SimRobot:
             self._to_endpoints(channel, msg, sender)
             for tw in self.twins_on[channel]:
                 tw.on_frame(msg, self.t)
+
+    def _samples(self, channel: str, msg: can.Message) -> bool:
+        """Does a twin answer this frame with its state (SYNC, an MIT command)? Only then is the
+        plant caught up to 'now' first; other frames wait for the thread's next step."""
+        arb = msg.arbitration_id
+        if arb == 0x080:
+            return True
+        return any(tw.protocol == "mit" and arb == tw.node_id for tw in self.twins_on[channel])
 
     def attach(self, channel: str, endpoint) -> None:
         with self.lock:

@@ -1,7 +1,7 @@
 # The default run (`make run`): the paper robot on the in-process simulated bus, in real time,
 # the proposed controller, case 1.
 robot: ../robots/paper_2dof.yaml
-controller: ../controllers/pid_nftsm.yaml
+controller: ../controllers/pid_nftsm_robot.yaml
 case: ../cases/case1.yaml
 loop:
   period: 0.001

@@ -1,6 +1,6 @@
 # The paper robot on odrive drives, simulated in real time; the proposed controller, case 1.
 robot: ../robots/paper_2dof_odrive.yaml
-controller: ../controllers/pid_nftsm.yaml
+controller: ../controllers/pid_nftsm_robot.yaml
 case: ../cases/case1.yaml
 loop:
   period: 0.001

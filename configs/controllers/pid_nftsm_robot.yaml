@@ -1,0 +1,26 @@
+# The proposed control with the paper's gains, plus the estimation filters a real robot needs:
+# encoder quantisation and wall-clock jitter make the raw second difference unusable for TDE
+# (measured: the unfiltered law faults within a second in real time on this machine).
+type: pid_nftsm
+gains:
+  eta1: 1.0
+  eta2: 1.0
+  rho1: 0.9
+  rho2: 1.05
+  delta: 0.01
+  kp: 80.0
+  ki: 6.0
+  kd: 1.0
+  k1: 1.0
+  k2: 1.0
+  beta: 0.6
+  k3min: 1.0
+  k3max: 20.0
+  eps: [0.5, 0.3]
+  theta: 0.5
+  varphi: 0.01
+  mbar: [0.15, 0.15]
+estimation:
+  tde_delay: 1
+  velocity_filter: {order: 2, cutoff_hz: 70.0}     # Butterworth on the velocity difference
+  nhat_filter: {order: 1, cutoff_hz: 50.0}         # first order on Nhat as a whole
