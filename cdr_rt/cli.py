@@ -59,13 +59,64 @@ def _bench(args) -> int:
 
 
 def _run(args) -> int:
+    import logging
+
     from .compare import CONFIGS
+    from .config import load_run
+    from .daemon import Daemon
+    from .schema import ConfigError
 
-    print("The daemon (issue 6) is not built yet; running the lockstep study of case 1 instead.",
-          file=sys.stderr)
-    from .compare import compare_main
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    path = args.config or str(CONFIGS / "runs" / "default.yaml")
+    try:
+        run = load_run(path)
+    except ConfigError as exc:
+        for i in exc.issues:
+            print(f"error: {i}", file=sys.stderr)
+        return 2
+    return Daemon(path, run, duration=args.duration, record=args.record, summary=args.json).main()
 
-    return compare_main([str(CONFIGS / "cases" / "case1.yaml")], ["pid_nftsm"], None, None, None)
+
+def _socket_path(args) -> str:
+    from .daemon import default_socket_path
+
+    return args.socket or default_socket_path()
+
+
+def _client(cmd: str):
+    def go(args) -> int:
+        import json
+
+        from .daemon import request
+
+        msg = {"cmd": cmd}
+        if cmd == "swap":
+            msg["file"] = str(Path(args.file).resolve())
+        try:
+            reply = request(_socket_path(args), msg)
+        except OSError as exc:
+            print(f"error: no daemon on {_socket_path(args)}: {exc}", file=sys.stderr)
+            return 1
+        print(json.dumps(reply, indent=1))
+        return 0 if reply.get("ok") else 1
+    return go
+
+
+def _plot(args) -> int:
+    from .recorder import plot
+
+    out = args.out or str(Path(args.file).with_suffix(".png"))
+    plot(args.file, out)
+    print(f"wrote {out}")
+    return 0
+
+
+def _export(args) -> int:
+    from .recorder import export_csv
+
+    n = export_csv(args.file, args.csv)
+    print(f"wrote {n} cycles to {args.csv}")
+    return 0
 
 
 def _probe(args) -> int:
@@ -129,9 +180,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", type=float, default=0.5, help="seconds to listen for heartbeats")
     p.set_defaults(func=_probe)
 
-    p = sub.add_parser("run", help="run the controller (default: paper robot, simulated, case 1)")
-    p.add_argument("config", nargs="?")
+    p = sub.add_parser("run", help="run the daemon (default: the paper robot simulated in real time, case 1)")
+    p.add_argument("config", nargs="?", help="run file (default: configs/runs/default.yaml)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of loop time")
+    p.add_argument("--record", default=None, help="write an MCAP recording")
+    p.add_argument("--json", default=None, help="write a summary (tracking, loop statistics, faults)")
+    p.add_argument("--log-level", default="WARNING")
     p.set_defaults(func=_run)
+
+    for name, helptext in (("status", "the running daemon's status"), ("reset-fault", "reset a latched fault"),
+                           ("stop", "stop the daemon safely")):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--socket", default=None)
+        p.set_defaults(func=_client(name))
+    p = sub.add_parser("swap", help="swap the running controller for the one in FILE (bumpless)")
+    p.add_argument("file")
+    p.add_argument("--socket", default=None)
+    p.set_defaults(func=_client("swap"))
+
+    p = sub.add_parser("plot", help="paper-style figure from a recording")
+    p.add_argument("file")
+    p.add_argument("--out", default=None)
+    p.set_defaults(func=_plot)
+    p = sub.add_parser("export", help="a recording as CSV")
+    p.add_argument("file")
+    p.add_argument("--csv", required=True)
+    p.set_defaults(func=_export)
 
     args = ap.parse_args(argv)
     return int(args.func(args) or 0)

@@ -288,6 +288,14 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class DaemonConfig:
+    socket: str | None = spec(None, doc="control socket path; null = $XDG_RUNTIME_DIR/cdr-rt.sock or /run/cdr-rt/cdr-rt.sock")
+    status_interval: float = spec(0.5, in_range(0.5, None, lo_open=False), doc="status line refresh [s] (>= 0.5)")
+    record_flush: float = spec(1.0, in_range(0.05, 10.0, False, False), doc="recording chunk flush period [s]")
+    max_message: int = spec(65536, (lambda v: v >= 256, "must be >= 256"), doc="largest control-socket line [bytes]")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     robot: RobotConfig
     controller: ControllerConfig
@@ -295,13 +303,15 @@ class RunConfig:
     loop: LoopConfig
     safety: SafetyConfig
     sources: dict[str, str]
+    daemon: DaemonConfig = DaemonConfig()
 
     @property
     def n_joints(self) -> int:
         return self.robot.n_joints
 
 
-SECTIONS = {"robot": RobotConfig, "case": CaseConfig, "loop": LoopConfig, "safety": SafetyConfig}
+SECTIONS = {"robot": RobotConfig, "case": CaseConfig, "loop": LoopConfig, "safety": SafetyConfig,
+            "daemon": DaemonConfig}
 
 
 def _n_joints_of(data: Any) -> int | None:
@@ -366,7 +376,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     if not isinstance(data, dict):
         raise ConfigError([Issue(str(path), "", 1, "expected a mapping with robot, controller and case")])
     from .schema import _hint
-    allowed = ("robot", "controller", "case", "loop", "safety")
+    allowed = ("robot", "controller", "case", "loop", "safety", "daemon")
     for k in data:
         if k not in allowed:
             top.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
@@ -394,7 +404,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     sources: dict[str, str] = {}
     # robot first: it fixes the number of joints that the other files' vectors are checked against
     n = None
-    for key in ("robot", "controller", "case", "loop", "safety"):
+    for key in allowed:
         if key in ("robot", "controller", "case") and key not in data:
             issues.append(Issue(str(path), key, None, "missing required key (a path or an inline mapping)"))
             continue
@@ -419,7 +429,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     if issues:
         raise ConfigError(issues)
     run = RunConfig(sections["robot"], sections["controller"], sections["case"], sections["loop"],
-                    sections["safety"], sources)
+                    sections["safety"], sources, sections["daemon"])
     _check_run(run)
     return run
 

@@ -12,6 +12,7 @@ import logging
 import math
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -85,6 +86,7 @@ class ControlLoop:
         self.reaction_done = False
         self.holding = False
         self._pending_swap: tuple[ControllerConfig, Controller] | None = None
+        self._requests: list = []
         self.swaps = 0
         self._stop = threading.Event()
         self.rt_reports: list = []
@@ -175,7 +177,23 @@ class ControlLoop:
         self._stop.set()
 
     # ------------------------------------------------------------------ one cycle
+    def call_in_loop(self, fn: Callable[[], Any]) -> "Future":
+        """Run fn in the control thread at the next cycle boundary (reset, anything that sends)."""
+        fut: Future = Future()
+        self._requests.append((fn, fut))
+        return fut
+
+    def _serve_requests(self) -> None:
+        while self._requests:
+            fn, fut = self._requests.pop(0)
+            try:
+                fut.set_result(fn())
+            except Exception as exc:  # the caller gets the error; the loop goes on
+                fut.set_exception(exc)
+
     def cycle(self) -> None:
+        if self._requests:
+            self._serve_requests()
         clock, T = self.clock, self.T
         deadline = self.t0 + self.k * T
         woke = clock.sleep_until(deadline)
@@ -219,7 +237,7 @@ class ControlLoop:
             else:
                 self._stale[i] = 0
                 self._frames_seen[i] = f
-        if np.any(self._stale > self.run_cfg.safety.feedback_timeout_cycles):
+        if (self._stale > self.run_cfg.safety.feedback_timeout_cycles).any():
             j = int(np.argmax(self._stale))
             self.safety.trip(STALE_FEEDBACK, j, f"no fresh frame for {self._stale[j]} cycles (limit "
                              f"{self.run_cfg.safety.feedback_timeout_cycles})", self.k, t)
@@ -346,6 +364,7 @@ class ControlLoop:
         self.ctrl = self._make(self.controller_cfg)
         self.stats.streak = 0
         self.state = "enabled"
+        self.begin()
         log.warning("fault %s reset; motion resumes from the measured position", cause)
         return f"reset {cause}"
 

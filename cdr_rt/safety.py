@@ -101,7 +101,11 @@ class Safety:
     def check_state(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> None:
         if self.fault is not None:
             return
-        if not np.all(np.isfinite(q)):
+        # one fused test for the common case (all fine); the diagnosis below only on a hit
+        if ((q >= self.q_min) & (q <= self.q_max) & (np.abs(qd) <= self.qd_max)
+                & (np.abs(ref.q - q) <= self.e_max)).all():
+            return
+        if not np.isfinite(q).all():
             j = int(np.argmin(np.isfinite(q)))
             self.trip(BAD_FEEDBACK, j, f"position is {q[j]}", cycle, t, q=q)
             return
@@ -133,19 +137,25 @@ class Safety:
             self.trip(GAIN_BOUNDS, None, f"{ctrl.name}.{name} = {getattr(ctrl, name)} outside its configured "
                       f"bounds", cycle, t, gain=getattr(ctrl, name))
             return
-        for k, v in ctrl.internals.items():
-            if not np.all(np.isfinite(v)):
+        internals = ctrl.internals
+        total = 0.0
+        for v in internals.values():           # NaN and inf survive a sum: one test for all
+            total += float(np.sum(v))
+        if math.isfinite(total):
+            return
+        for k, v in internals.items():
+            if not np.isfinite(v).all():
                 self.trip(NONFINITE_INTERNAL, None, f"{ctrl.name} internal {k} = {v}", cycle, t, value=v)
                 return
 
     def limit_torque(self, tau: np.ndarray, cycle: int, t: float) -> np.ndarray:
         """Clamp and rate-limit; non-finite or far out-of-range torque is a fault (and becomes 0)."""
-        if not np.all(np.isfinite(tau)):
+        if not np.isfinite(tau).all():
             j = int(np.argmin(np.isfinite(tau)))
             self.trip(NONFINITE_TORQUE, j, f"controller torque is {tau[j]}", cycle, t, tau=tau)
             return np.zeros_like(self.last_tau)
         over = np.abs(tau) > self.tau_fault
-        if np.any(over):
+        if over.any():
             j = int(np.argmax(over))
             self.trip(TORQUE_RANGE, j, f"controller torque {tau[j]:.1f} N m beyond {self.tau_fault[j]:.1f} N m "
                       f"({self.cfg.torque_fault_ratio:g} x the limit)", cycle, t, tau=tau)

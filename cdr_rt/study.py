@@ -243,7 +243,8 @@ def with_overrides(run: RunConfig, overrides: dict[str, Any]) -> RunConfig:
     from .config import load_run_data, to_plain
 
     data = {"robot": to_plain(run.robot), "controller": _controller_plain(run.controller),
-            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety)}
+            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
+            "daemon": to_plain(run.daemon)}
     return load_run_data(data, overrides, sources=run.sources)
 
 

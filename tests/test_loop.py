@@ -264,7 +264,6 @@ def test_no_auto_resume_after_feedback_returns(launched):
     assert all(t.joint_torque() == 0.0 for t in L.sims[0].twins)
     # only an explicit reset resumes motion
     assert L.loop.reset_fault().startswith("reset")
-    L.loop.begin()
     run_cycles(L, 50)
     assert L.loop.safety.fault is None and all(t.torque_enabled for t in L.sims[0].twins)
 

@@ -129,9 +129,9 @@ class Controller:
         for name, (lo, hi) in self.gain_bounds.items():
             g = getattr(self, name)
             tol = 1e-9
-            if lo is not None and np.any(g < self.p[lo] - tol):
+            if lo is not None and (g < self.p[lo] - tol).any():
                 bad.append(name)
-            elif hi is not None and np.any(g > self.p[hi] + tol):
+            elif hi is not None and (g > self.p[hi] + tol).any():
                 bad.append(name)
         return bad
 

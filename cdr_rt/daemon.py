@@ -1,0 +1,450 @@
+"""The daemon on the robot PC: lifecycle, signals, control socket, sd_notify, recording.
+
+Threads: the control thread runs the loop and nothing else; the main thread handles
+signals, the status line and systemd; one thread serves the control socket; one drains
+the telemetry ring into the recording. None of them touches a drive except through
+requests the control thread executes at a cycle boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import selectors
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from .config import DaemonConfig, RunConfig, load_run, load_section, to_plain
+from .schema import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def default_socket_path() -> str:
+    base = os.environ.get("XDG_RUNTIME_DIR") or "/run/cdr-rt"
+    return str(Path(base) / "cdr-rt.sock")
+
+
+# ------------------------------------------------------------------ systemd
+
+class Notifier:
+    """sd_notify datagrams to $NOTIFY_SOCKET; without it, nothing."""
+
+    def __init__(self, env: dict | None = None):
+        env = os.environ if env is None else env
+        self.addr = env.get("NOTIFY_SOCKET")
+        usec = env.get("WATCHDOG_USEC")
+        self.watchdog_interval = int(usec) / 2e6 if usec and usec.isdigit() else None
+        self.sock = None
+        if self.addr:
+            if self.addr.startswith("@"):
+                self.addr = "\0" + self.addr[1:]
+            self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+    def notify(self, *lines: str) -> None:
+        if self.sock is None:
+            return
+        try:
+            self.sock.sendto("\n".join(lines).encode(), self.addr)
+        except OSError as exc:  # systemd gone: nothing to tell
+            log.debug("sd_notify: %s", exc)
+
+
+# ------------------------------------------------------------------ control socket
+
+class AlreadyRunning(RuntimeError):
+    pass
+
+
+class ControlServer:
+    """Line-delimited JSON over a Unix socket (mode 0600); bounded lines; unknown commands refused."""
+
+    def __init__(self, path: str, handler, max_message: int = 65536):
+        self.path = path
+        self.handler = handler
+        self.max = max_message
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if os.path.exists(path):
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                probe.connect(path)
+            except OSError:
+                os.unlink(path)         # a stale socket of a daemon that died
+            else:
+                probe.close()
+                raise AlreadyRunning(f"another cdr-rt daemon is running on {path}")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        old = os.umask(0o177)
+        try:
+            self.sock.bind(path)
+        finally:
+            os.umask(old)
+        os.chmod(path, 0o600)
+        self.sock.listen(8)
+        self.sock.setblocking(False)
+        self.sel = selectors.DefaultSelector()
+        self.sel.register(self.sock, selectors.EVENT_READ)
+        self._bufs: dict[socket.socket, bytes] = {}
+        self._stop = threading.Event()
+        self.refused = 0
+        self.thread = threading.Thread(target=self._serve, name="control-socket", daemon=True)
+
+    def start(self) -> "ControlServer":
+        self.thread.start()
+        return self
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            for key, _ in self.sel.select(timeout=0.2):
+                if key.fileobj is self.sock:
+                    try:
+                        conn, _ = self.sock.accept()
+                    except OSError:
+                        continue
+                    conn.setblocking(False)
+                    self._bufs[conn] = b""
+                    self.sel.register(conn, selectors.EVENT_READ)
+                else:
+                    self._read(key.fileobj)
+
+    def _read(self, conn: socket.socket) -> None:
+        try:
+            chunk = conn.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self._close(conn)
+            return
+        buf = self._bufs[conn] + chunk
+        while b"\n" in buf:
+            line, buf = buf.split(b"\n", 1)
+            self._reply(conn, self._handle(line))
+        if len(buf) > self.max:
+            self.refused += 1
+            self._reply(conn, {"ok": False, "error": f"message longer than {self.max} bytes"})
+            self._close(conn)
+            return
+        self._bufs[conn] = buf
+
+    def _handle(self, line: bytes) -> dict:
+        if len(line) > self.max:
+            self.refused += 1
+            return {"ok": False, "error": f"message longer than {self.max} bytes"}
+        try:
+            req = json.loads(line)
+        except (ValueError, UnicodeDecodeError) as exc:
+            self.refused += 1
+            return {"ok": False, "error": f"not JSON: {exc}"}
+        if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
+            self.refused += 1
+            return {"ok": False, "error": 'expected an object like {"cmd": "status"}'}
+        try:
+            return self.handler(req)
+        except Exception as exc:  # never let a request take the daemon down
+            log.exception("control request %r", req.get("cmd"))
+            return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+
+    def _reply(self, conn: socket.socket, msg: dict) -> None:
+        try:
+            conn.setblocking(True)
+            conn.settimeout(1.0)
+            conn.sendall(json.dumps(msg, default=_json_default).encode() + b"\n")
+            conn.setblocking(False)
+        except OSError:
+            self._close(conn)
+
+    def _close(self, conn: socket.socket) -> None:
+        try:
+            self.sel.unregister(conn)
+        except (KeyError, ValueError):
+            pass
+        self._bufs.pop(conn, None)
+        conn.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=2.0)
+        for conn in list(self._bufs):
+            self._close(conn)
+        self.sock.close()
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, (np.floating, np.integer)):
+            return o.item()
+    except ImportError:  # pragma: no cover
+        pass
+    return str(o)
+
+
+def request(path: str, msg: dict, timeout: float = 5.0) -> dict:
+    """Client side: one request, one reply."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    try:
+        s.connect(path)
+        s.sendall(json.dumps(msg).encode() + b"\n")
+        buf = b""
+        while b"\n" not in buf:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+        return json.loads(buf.split(b"\n", 1)[0])
+    finally:
+        s.close()
+
+
+# ------------------------------------------------------------------ the daemon
+
+class Daemon:
+    def __init__(self, run_path: str | None, run: RunConfig, duration: float | None = None,
+                 record: str | None = None, summary: str | None = None, status_line: bool | None = None):
+        self.run_path = run_path
+        self.run = run
+        self.duration = duration
+        self.record_path = record
+        self.summary_path = summary
+        self.status_line = sys.stderr.isatty() if status_line is None else status_line
+        self.notifier = Notifier()
+        self.stop_event = threading.Event()
+        self.hup = threading.Event()
+        self.launched = None
+        self.loop = None
+        self.recorder = None
+        self.server: ControlServer | None = None
+        self.control_error: BaseException | None = None
+        self.ready = False
+        self.swap_log: list[dict] = []
+
+    # -------------------------------------------------------------- requests
+    def handle(self, req: dict) -> dict:
+        cmd = req["cmd"]
+        loop = self.loop
+        if cmd == "status":
+            st = loop.status()
+            st["tracking"] = loop.tracking()
+            st["ok"] = True
+            return st
+        if cmd == "swap":
+            return self.swap(req.get("file"))
+        if cmd == "reset-fault":
+            fut = loop.call_in_loop(loop.reset_fault)
+            try:
+                return {"ok": True, "result": fut.result(timeout=10.0)}
+            except Exception as exc:
+                return {"ok": False, "error": f"reset failed: {exc}"}
+        if cmd == "stop":
+            self.stop_event.set()
+            return {"ok": True, "result": "stopping"}
+        return {"ok": False, "error": f"unknown command {cmd!r}; known: status, swap, reset-fault, stop"}
+
+    def swap(self, path: Any, cfg=None) -> dict:
+        """Validate off the control thread, switch at a cycle boundary; a rejected file changes nothing."""
+        loop = self.loop
+        if cfg is None:
+            if not isinstance(path, str) or not path:
+                return {"ok": False, "error": 'swap needs {"file": "controller.yaml"}'}
+            try:
+                cfg = load_section("controller", path, loop.n)
+                issues = []
+                cfg.estimation.check_period(loop.T, lambda k, m: issues.append(f"{path}: estimation.{k}: {m}"))
+                if issues:
+                    raise ValueError("; ".join(issues))
+            except ConfigError as exc:
+                msg = "; ".join(str(i) for i in exc.issues)
+                log.error("swap to %s rejected: %s", path, msg)
+                return {"ok": False, "error": msg}
+            except ValueError as exc:
+                log.error("swap to %s rejected: %s", path, exc)
+                return {"ok": False, "error": str(exc)}
+        before = loop.swaps
+        loop.request_swap(cfg)
+        deadline = time.monotonic() + 2.0
+        while loop.swaps == before and time.monotonic() < deadline and loop.safety.fault is None:
+            time.sleep(0.002)
+        if loop.swaps == before:
+            return {"ok": False, "error": "not swapped (the loop is faulted or not running)"}
+        rec = {"controller": cfg.type, "cycle": loop.k, "file": path}
+        self.swap_log.append(rec)
+        if self.recorder:
+            self.recorder.event("swap", f"controller {cfg.type} from {path}", rec)
+        log.info("swapped to %s (%s) at cycle %d", cfg.type, path, loop.k)
+        return {"ok": True, **rec}
+
+    def reload(self) -> None:
+        """SIGHUP: re-read the run file; swap if its controller section changed."""
+        if not self.run_path:
+            log.warning("SIGHUP: no run file to re-read (running the built-in default)")
+            return
+        try:
+            new = load_run(self.run_path)
+        except ConfigError as exc:
+            log.error("SIGHUP: %s rejected, keeping the running controller: %s", self.run_path,
+                      "; ".join(str(i) for i in exc.issues))
+            return
+        if new.controller == self.loop.controller_cfg:
+            log.info("SIGHUP: controller section unchanged")
+            return
+        res = self.swap(self.run_path, cfg=new.controller)
+        log.info("SIGHUP: %s", res)
+
+    # -------------------------------------------------------------- lifecycle
+    def _control_thread(self) -> None:
+        try:
+            self.loop.run(duration=self.duration)
+        except BaseException as exc:  # bring-up failure or a bug: stop safely, report
+            self.control_error = exc
+        finally:
+            self.stop_event.set()
+
+    def main(self) -> int:
+        from drivers.session import BringupError
+
+        from .launch import StartupError, launch
+
+        run = self.run
+        sock_path = run.daemon.socket or default_socket_path()
+        try:
+            self.server = ControlServer(sock_path, self.handle, run.daemon.max_message)
+        except AlreadyRunning as exc:
+            print(f"cdr-rt: {exc}", file=sys.stderr)
+            return 1
+        except OSError as exc:
+            print(f"cdr-rt: cannot create the control socket {sock_path}: {exc}", file=sys.stderr)
+            return 1
+        try:
+            self.launched = launch(run)
+        except StartupError as exc:
+            print(f"cdr-rt: {exc}", file=sys.stderr)
+            self.server.close()
+            return 1
+        self.loop = self.launched.loop
+        self.loop.on_fault.append(self._on_fault)
+        if self.record_path:
+            from .recorder import Recorder
+
+            self.recorder = Recorder(self.record_path, self.loop.ring, run.daemon.record_flush,
+                                     config=_plain_run(run)).start()
+        self.server.start()
+        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+        signal.signal(signal.SIGTERM, lambda *a: self.stop_event.set())
+        signal.signal(signal.SIGINT, lambda *a: self.stop_event.set())
+        signal.signal(signal.SIGHUP, lambda *a: self.hup.set())
+        ctl = threading.Thread(target=self._control_thread, name="control", daemon=True)
+        ctl.start()
+        code = 0
+        try:
+            self._supervise(ctl)
+        finally:
+            self.loop.request_stop()
+            ctl.join(timeout=10.0)
+            try:
+                self.loop.stop()          # torque to the safe state, drives disabled
+            except Exception:  # pragma: no cover - a vanished bus at exit
+                log.exception("safe stop")
+            if self.recorder:
+                self.recorder.close()
+            self.server.close()
+            self.notifier.notify("STOPPING=1", "STATUS=stopped")
+            self.launched.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+            if self.status_line:
+                print(file=sys.stderr)
+            self._write_summary()
+        err = self.control_error
+        if err is not None:
+            if isinstance(err, (BringupError, StartupError)):
+                print(f"cdr-rt: startup failed, drives left disabled: {err}", file=sys.stderr)
+            else:
+                print(f"cdr-rt: control loop stopped by {type(err).__name__}: {err}", file=sys.stderr)
+            code = 1
+        return code
+
+    def _supervise(self, ctl: threading.Thread) -> None:
+        loop = self.loop
+        last_status = 0.0
+        last_wd = 0.0
+        last_cycle = -1
+        while not self.stop_event.wait(0.05):
+            now = time.monotonic()
+            if self.hup.is_set():
+                self.hup.clear()
+                self.reload()
+            if not self.ready and loop.state == "running" and loop.k >= 10:
+                self.ready = True
+                self.notifier.notify("READY=1", f"STATUS={self._short()}")
+            wd = self.notifier.watchdog_interval or 1.0
+            if self.ready and now - last_wd >= wd:
+                # only while the cycle counter advances and no fault is latched
+                if loop.k != last_cycle and loop.safety.fault is None:
+                    self.notifier.notify("WATCHDOG=1", f"STATUS={self._short()}")
+                else:
+                    self.notifier.notify(f"STATUS={self._short()}")
+                last_cycle = loop.k
+                last_wd = now
+            if self.status_line and now - last_status >= self.run.daemon.status_interval:
+                last_status = now
+                sys.stderr.write("\r" + self._line() + "\033[K")
+                sys.stderr.flush()
+
+    def _short(self) -> str:
+        loop = self.loop
+        f = loop.safety.fault
+        return f"{loop.state} cycle {loop.k}" + (f" FAULT {f.cause}" if f else "")
+
+    def _line(self) -> str:
+        loop = self.loop
+        tr = loop.tracking()
+        st = loop.stats.hist["cycle"].percentile(99)
+        f = loop.safety.fault
+        gain = loop.ctrl.internals.get("k3hat", loop.ctrl.internals.get("k4hat"))
+        g = "/".join(f"{x:.2f}" for x in gain) if gain is not None else "-"
+        return (f"t={loop.k * loop.T:8.2f}s  rms={'/'.join(f'{x:.4f}' for x in tr['rms_deg'])}deg  "
+                f"max={'/'.join(f'{x:.3f}' for x in tr['max_deg'])}deg  k3hat={g}  "
+                f"p99={st * 1e3:.2f}ms  overruns={loop.stats.overruns}  "
+                f"{'FAULT ' + f.cause + (' ' + f.joint if f.joint else '') if f else loop.state}")
+
+    def _on_fault(self, fault) -> None:
+        self.notifier.notify(f"STATUS=FAULT {fault.cause}")
+        if self.recorder:
+            self.recorder.event("fault", str(fault), fault.as_dict(), fault=True)
+
+    def _write_summary(self) -> None:
+        if not self.summary_path or self.loop is None:
+            return
+        loop = self.loop
+        out = {"tracking": loop.tracking(), "loop": loop.stats.summary(), "safety": loop.safety.counters(),
+               "faults": [f.as_dict() for f in loop.safety.faults_seen], "swaps": self.swap_log,
+               "controller": loop.controller_cfg.type, "cycles": loop.k,
+               "real_time_settings": [str(r) for r in loop.rt_reports],
+               "recording": None if not self.recorder else {"path": str(self.recorder.path),
+                                                            "messages": self.recorder.messages,
+                                                            "bytes": self.recorder.bytes}}
+        Path(self.summary_path).write_text(json.dumps(out, indent=1, default=_json_default))
+
+
+def _plain_run(run: RunConfig) -> dict:
+    return {"robot": to_plain(run.robot), "controller": {"type": run.controller.type,
+                                                         "gains": to_plain(run.controller.gains)},
+            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety)}
