@@ -66,7 +66,9 @@ def _run(args) -> int:
     from .daemon import Daemon
     from .schema import ConfigError
 
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from .daemon import queue_logging
+
+    listener = queue_logging(args.log_level.upper())
     path = args.config or str(CONFIGS / "runs" / "default.yaml")
     try:
         run = load_run(path)
@@ -74,7 +76,10 @@ def _run(args) -> int:
         for i in exc.issues:
             print(f"error: {i}", file=sys.stderr)
         return 2
-    return Daemon(path, run, duration=args.duration, record=args.record, summary=args.json).main()
+    try:
+        return Daemon(path, run, duration=args.duration, record=args.record, summary=args.json).main()
+    finally:
+        listener.stop()
 
 
 def _socket_path(args) -> str:

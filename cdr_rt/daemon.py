@@ -28,6 +28,23 @@ from .schema import ConfigError
 log = logging.getLogger(__name__)
 
 
+def queue_logging(level: str = "WARNING"):
+    """Log records go through a queue to a writer thread: the control thread never blocks on a
+    full pipe, a slow terminal or journald backpressure because it logged an overrun."""
+    import logging.handlers
+    import queue
+
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    listener = logging.handlers.QueueListener(q, handler, respect_handler_level=False)
+    root = logging.getLogger()
+    root.handlers[:] = [logging.handlers.QueueHandler(q)]
+    root.setLevel(level)
+    listener.start()
+    return listener
+
+
 def default_socket_path() -> str:
     base = os.environ.get("XDG_RUNTIME_DIR") or "/run/cdr-rt"
     return str(Path(base) / "cdr-rt.sock")
@@ -48,12 +65,16 @@ class Notifier:
             if self.addr.startswith("@"):
                 self.addr = "\0" + self.addr[1:]
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self.sock.setblocking(False)    # a full receiver queue must never stall the daemon
+        self.dropped = 0
 
     def notify(self, *lines: str) -> None:
         if self.sock is None:
             return
         try:
             self.sock.sendto("\n".join(lines).encode(), self.addr)
+        except BlockingIOError:
+            self.dropped += 1
         except OSError as exc:  # systemd gone: nothing to tell
             log.debug("sd_notify: %s", exc)
 
@@ -284,11 +305,11 @@ class Daemon:
             time.sleep(0.002)
         if loop.swaps == before:
             return {"ok": False, "error": "not swapped (the loop is faulted or not running)"}
-        rec = {"controller": cfg.type, "cycle": loop.k, "file": path}
+        rec = {"controller": cfg.type, "cycle": loop.swap_cycle, "file": path}
         self.swap_log.append(rec)
         if self.recorder:
             self.recorder.event("swap", f"controller {cfg.type} from {path}", rec)
-        log.info("swapped to %s (%s) at cycle %d", cfg.type, path, loop.k)
+        log.info("swapped to %s (%s) at cycle %d", cfg.type, path, loop.swap_cycle)
         return {"ok": True, **rec}
 
     def reload(self) -> None:

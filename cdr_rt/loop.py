@@ -88,6 +88,7 @@ class ControlLoop:
         self._pending_swap: tuple[ControllerConfig, Controller] | None = None
         self._requests: list = []
         self.swaps = 0
+        self.swap_cycle: int | None = None
         self._stop = threading.Event()
         self.rt_reports: list = []
         self.ratelog = RateLimitedLog(1.0)
@@ -385,6 +386,7 @@ class ControlLoop:
         self.ctrl, self.controller_cfg = ctrl, cfg
         self.gain_name = GAIN_OF.get(cfg.type)
         self.swaps += 1
+        self.swap_cycle = self.k
         log.info("controller swapped to %s at cycle %d", cfg.type, self.k)
 
     # ------------------------------------------------------------------ telemetry

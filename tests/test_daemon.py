@@ -1,0 +1,251 @@
+"""The daemon in a subprocess on the simulated robot: socket, swaps, SIGHUP, SIGTERM, sd_notify, recording."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdr_rt.daemon import request
+from cdr_rt.recorder import as_arrays, read_states
+
+from conftest import CONFIGS, ROOT
+
+
+def write_run(tmp: Path, controller: str = "pid.yaml", extra: str = "", case: str | None = None) -> Path:
+    case_line = f"case: {case}" if case else f"case: {CONFIGS / 'cases' / 'case1.yaml'}"
+    p = tmp / "run.yaml"
+    p.write_text(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}\ncontroller: {CONFIGS / 'controllers' / controller}\n"
+                 f"{case_line}\nloop: {{period: 0.001, clock: realtime}}\n"
+                 f"daemon: {{socket: {tmp / 'cdr-rt.sock'}}}\n{extra}")
+    return p
+
+
+class Notify:
+    """A stand-in for systemd's notify socket: a thread receives as systemd would."""
+
+    def __init__(self, tmp: Path):
+        import threading
+
+        self.path = str(tmp / "notify.sock")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.05)
+        self.got: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                self.got.append((time.monotonic(), self.sock.recv(4096).decode()))
+            except socket.timeout:
+                pass
+
+    def pump(self, seconds: float = 0.0) -> None:
+        time.sleep(seconds)      # collect for a while (the receiving thread is always on)
+
+    def has(self, text: str) -> bool:
+        return any(text in m for _, m in self.got)
+
+
+class Proc:
+    """A daemon subprocess whose output goes to files (a full pipe must not stall it)."""
+
+    def __init__(self, tmp: Path, run: Path, args, env, tag):
+        self.out_path, self.err_path = tmp / f"{tag}.out", tmp / f"{tag}.err"
+        e = dict(os.environ, XDG_RUNTIME_DIR=str(tmp), **(env or {}))
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.p = subprocess.Popen([sys.executable, "-m", "cdr_rt.cli", "run", str(run), *args,
+                                       "--log-level", "INFO"], cwd=ROOT, env=e, stdout=out, stderr=err)
+
+    def poll(self):
+        return self.p.poll()
+
+    def send_signal(self, sig):
+        self.p.send_signal(sig)
+
+    def kill(self):
+        self.p.kill()
+
+    @property
+    def returncode(self):
+        return self.p.returncode
+
+    def communicate(self, timeout):
+        self.p.wait(timeout=timeout)
+        return self.out_path.read_text(), self.err_path.read_text()
+
+
+def start(tmp: Path, run: Path, *args, env=None, tag="daemon"):
+    return Proc(tmp, run, args, env, tag)
+
+
+def wait_for(pred, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def status(sock):
+    try:
+        return request(str(sock), {"cmd": "status"})
+    except OSError:
+        return None
+
+
+def raw(sock_path, data: bytes) -> dict:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(5)
+    s.connect(str(sock_path))
+    s.sendall(data)
+    buf = b""
+    while b"\n" not in buf:
+        chunk = s.recv(65536)
+        if not chunk:
+            break
+        buf += chunk
+    s.close()
+    return json.loads(buf.split(b"\n")[0])
+
+
+def test_daemon_lifecycle(tmp_path):
+    run = write_run(tmp_path)
+    sock = tmp_path / "cdr-rt.sock"
+    notify = Notify(tmp_path)
+    rec, summary = tmp_path / "rec.mcap", tmp_path / "summary.json"
+    proc = start(tmp_path, run, "--record", str(rec), "--json", str(summary),
+                 env={"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "200000"})
+    try:
+        s1 = wait_for(lambda: (st := status(sock)) and st["state"] == "running" and st, what="daemon running")
+        assert oct(os.stat(sock).st_mode & 0o777) == "0o600"
+        s2 = wait_for(lambda: (st := status(sock)) and st["cycle"] > s1["cycle"] + 200 and st, what="cycles")
+        assert s2["controller"] == "pid" and s2["fault"] is None
+        notify.pump(0.5)
+        assert notify.has("READY=1") and notify.has("WATCHDOG=1")
+
+        # a second daemon on the same socket is refused, and does not touch the drives
+        second = start(tmp_path, run, tag="second")
+        out, err = second.communicate(timeout=30)
+        assert second.returncode == 1 and "another cdr-rt daemon" in err
+
+        # bad requests are refused without disturbing the loop
+        assert "unknown command" in request(str(sock), {"cmd": "launch-missiles"})["error"]
+        assert "not JSON" in raw(sock, b"{nope\n")["error"]
+        assert "longer than" in raw(sock, b"x" * 70000)["error"]
+        assert "expected an object" in raw(sock, b"[1, 2]\n")["error"]
+        bad = tmp_path / "bad.yaml"
+        bad.write_text("type: pid_nftsm\ngains: {rho1: 3.0}\n")
+        r = request(str(sock), {"cmd": "swap", "file": str(bad)})
+        assert not r["ok"] and "gains.rho1" in r["error"]
+        r = request(str(sock), {"cmd": "swap", "file": str(tmp_path / "missing.yaml")})
+        assert not r["ok"] and "file not found" in r["error"]
+        s3 = status(sock)
+        assert s3["cycle"] > s2["cycle"] and s3["controller"] == "pid" and s3["fault"] is None
+
+        # swap mid-run: bumpless. (A PID with other gains: on this machine's wall-clock jitter the
+        # TDE controllers lose stability within a second, which is a separate, measured finding.)
+        other = tmp_path / "pid2.yaml"
+        other.write_text("type: pid\ngains: {kp: [900.0, 300.0], ki: [100.0, 50.0], kd: [40.0, 10.0], "
+                         "tau_limit: 200.0}\n")
+        r = request(str(sock), {"cmd": "swap", "file": str(other)})
+        assert r["ok"] and r["controller"] == "pid"
+        swap_cycle = r["cycle"]
+        assert status(sock)["swaps"] == 1
+
+        # SIGHUP with an invalid run file: rejected, the running controller stays
+        run.write_text(run.read_text().replace("pid.yaml", "does-not-exist.yaml"))
+        proc.send_signal(signal.SIGHUP)
+        wait_for(lambda: (st := status(sock)) and st["cycle"] > s3["cycle"] + 300, what="cycles after SIGHUP")
+        assert status(sock)["swaps"] == 1 and status(sock)["fault"] is None
+
+        time.sleep(0.3)   # let the recorder flush a chunk covering the swap (not a correctness wait)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "SIGHUP" in err and "rejected" in err
+    notify.pump(0.2)
+    assert notify.has("STOPPING=1")
+    summ = json.loads(summary.read_text())
+    assert summ["swaps"][0]["controller"] == "pid" and summ["faults"] == []
+    # the recording opens and holds every cycle up to the stop
+    states, events = read_states(rec)
+    a = as_arrays(states)
+    assert len(states) == summ["loop"]["cycles"]                      # one message per cycle run
+    gaps = np.diff(a["cycle"])
+    assert np.all(gaps >= 1) and a["cycle"][-1] == summ["cycles"] - 1   # up to the last period
+    assert int((gaps - 1).sum()) + int(a["cycle"][0]) == summ["loop"]["skipped_periods"]  # gaps = skipped
+    assert any(e["kind"] == "swap" for e in events)
+    # bumpless: the torque of the swap cycle continues the last one to within 1 N m; afterwards the
+    # new gains act, and the change per cycle stays within what the run shows anyway (its p99.9)
+    i = int(np.searchsorted(a["cycle"], swap_cycle))
+    assert a["cycle"][i] == swap_cycle
+    assert np.abs(a["tau"][i] - a["tau"][i - 1]).max() < 1.0, a["tau"][i - 1:i + 1]
+    d = np.abs(np.diff(a["tau"], axis=0))
+    assert d[i:i + 5].max() <= 3 * np.percentile(d, 99.9)
+
+
+def test_no_watchdog_after_a_latched_fault(tmp_path):
+    case = tmp_path / "step.yaml"
+    case.write_text("name: step\nduration: 20\nreference: {type: step, amplitude_deg: 30.0, step_time: 1.0}\n"
+                    "initial: {q_deg: 0.0, qd_deg_s: 0.0, motor_deg: 0.0}\n")
+    robot = tmp_path / "robot.yaml"
+    robot.write_text((CONFIGS / "robots" / "paper_2dof.yaml").read_text().replace("tracking_error_deg: 20",
+                                                                                   "tracking_error_deg: 10"))
+    run = write_run(tmp_path, case=str(case))
+    run.write_text(run.read_text().replace(str(CONFIGS / "robots" / "paper_2dof.yaml"), str(robot)))
+    sock = tmp_path / "cdr-rt.sock"
+    notify = Notify(tmp_path)
+    proc = start(tmp_path, run, env={"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "100000"})
+    try:
+        st = wait_for(lambda: (s := status(sock)) and s["fault"] and s, timeout=30, what="the fault")
+        assert st["fault"]["cause"] == "tracking_error"
+        t_fault = time.monotonic()
+        notify.pump(0.6)
+        before = [m for t, m in notify.got if t < t_fault - 0.15]
+        after = [m for t, m in notify.got if t > t_fault + 0.15]
+        assert any("READY=1" in m for m in before) and any("WATCHDOG=1" in m for m in before)
+        assert after and not any("WATCHDOG=1" in m for m in after)
+        assert any("FAULT" in m for m in after)
+        # and the drives are disabled, not resuming
+        assert status(sock)["state"] == "faulted"
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+
+
+def test_startup_failure_is_one_clear_line(tmp_path):
+    run = write_run(tmp_path)
+    text = run.read_text().replace(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}", "robot: robot.yaml")
+    run.write_text(text)
+    (tmp_path / "robot.yaml").write_text((CONFIGS / "robots" / "paper_2dof.yaml").read_text().replace(
+        "interface: cdr_sim        # the in-process simulated robot; on a robot PC: socketcan / can0",
+        "interface: socketcand\n    options: {host: 127.0.0.1, port: 9}"))
+    proc = start(tmp_path, run)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    lines = [l for l in err.splitlines() if l.startswith("cdr-rt:")]
+    assert len(lines) == 1 and "cannot open bus 'sim0'" in lines[0]
+
+
+def test_bad_config_exits_2(tmp_path):
+    run = write_run(tmp_path, extra="loop: {period: -1}\n")
+    proc = start(tmp_path, run)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "duplicate key" in err or "loop.period" in err or "period" in err
