@@ -244,7 +244,8 @@ class ControlLoop:
                              f"{self.run_cfg.safety.feedback_timeout_cycles})", self.k, t)
         q = self._positions()
         stale = self._stale > 0
-        if stale.any() and self.safety.fault is None:
+        any_stale = bool(stale.any())
+        if any_stale and self.safety.fault is None:
             # Ride through a missing frame: extrapolate from the last fresh sample instead of
             # differentiating a repeated one (zero velocity, then a double step: a spike in qdd
             # and Nhat). The feedback watchdog bounds how long this may go on.
@@ -259,17 +260,21 @@ class ControlLoop:
             stamps = np.array([d.feedback.sample_time for d in self.drivers])
             dt = None
             if self._last_sample is not None:
-                gap = np.where(stale, T, stamps - self._last_sample)
-                # trust a measured spacing between half a period and ten; outside that (a repeat
-                # at start-up, a burst) the nominal period is the better guess
-                gap = np.where((gap >= 0.5 * T) & (gap <= 10 * T), gap, T)
-                if np.any(np.abs(gap - T) > 0.05 * T):
-                    dt = gap
+                gap = stamps - self._last_sample
+                if any_stale:
+                    gap = np.where(stale, T, gap)
+                if not ((gap > 0.95 * T) & (gap < 1.05 * T)).all():
+                    # trust a measured spacing between half a period and ten; outside that (a
+                    # repeat at start-up, a burst) the nominal period is the better guess
+                    dt = np.where((gap >= 0.5 * T) & (gap <= 10 * T), gap, T)
             qd, qdd = self.diff.update(q, dt)
-            self._q_fresh = np.where(stale, self._q_fresh, q)
-            self._qd_fresh = np.where(stale, self._qd_fresh, qd)
-            self._last_sample = stamps if self._last_sample is None else np.where(stale, self._last_sample + T,
-                                                                                  stamps)
+            if any_stale:
+                self._q_fresh = np.where(stale, self._q_fresh, q)
+                self._qd_fresh = np.where(stale, self._qd_fresh, qd)
+                self._last_sample = (stamps if self._last_sample is None
+                                     else np.where(stale, self._last_sample + T, stamps))
+            else:
+                self._q_fresh, self._qd_fresh, self._last_sample = q, qd, stamps
         if self.safety.fault is None:
             ref = self.safety.clamp_reference(self.traj.sample(t))
             self.safety.check_state(q, qd if finite else q, ref, self.k, t)

@@ -249,3 +249,14 @@ def test_bad_config_exits_2(tmp_path):
     proc = start(tmp_path, run)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 2 and "duplicate key" in err or "loop.period" in err or "period" in err
+
+
+def test_systemd_unit_never_restarts_into_motion():
+    import configparser
+
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.read(CONFIGS / "systemd" / "cdr-rt.service")
+    svc = unit["Service"]
+    assert svc["Type"] == "notify" and svc["WatchdogSec"] and svc["CPUSchedulingPolicy"] == "fifo"
+    assert svc["LimitRTPRIO"] and svc["LimitMEMLOCK"] and svc["User"] != "root"
+    assert svc["Restart"] == "no" and "cdr-rt run" in svc["ExecStart"]
