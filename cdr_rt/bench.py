@@ -371,8 +371,54 @@ def bench_recording(t: Table, quick: bool) -> None:
     t.add("recording", "loop wake p99, recording on", res[True][0] * 1e6, "us", f"{res[True][1]} overruns")
 
 
+def bench_socket(t: Table, quick: bool) -> None:
+    """The loop's wake p99 while a client polls `status` over the control socket at 100 Hz."""
+    import tempfile
+    import threading
+
+    from .daemon import ControlServer
+    from .launch import launch
+
+    seconds = 2.0 if quick else 10.0
+    ov = {"controller.type": "pid", "controller.gains": {"kp": [600.0, 200.0], "ki": [300.0, 100.0],
+                                                          "kd": [30.0, 8.0], "tau_limit": 200.0},
+          "controller.estimation": {}}
+    for polled in (False, True):
+        L = launch(_run_cfg("default", **ov))
+        with tempfile.TemporaryDirectory() as tmp:
+            path = str(Path(tmp) / "s.sock")
+            from .daemon import Daemon
+
+            d = Daemon(None, L.loop.run_cfg)
+            d.loop = L.loop
+            srv = ControlServer(path, d.handle).start()
+            refresher = threading.Thread(target=lambda: [d._refresh_status() or time.sleep(0.1)
+                                                         for _ in range(int(seconds * 10) + 20)], daemon=True)
+            refresher.start()      # the daemon's supervisor refreshes the snapshot at 10 Hz
+            # the client is another process, as `cdr-rt status` or a dashboard would be
+            code = ("import sys, time\nfrom cdr_rt.daemon import request\nn = 0\nnxt = time.monotonic()\n"
+                    f"end = nxt + {seconds}\n"
+                    "while time.monotonic() < end:\n"
+                    f"    request({path!r}, {{'cmd': 'status'}})\n    n += 1\n    nxt += 0.01\n"
+                    "    time.sleep(max(0.0, nxt - time.monotonic()))\nprint(n)\n")
+            import subprocess
+
+            proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) if polled else None
+            try:
+                L.loop.run(duration=seconds)
+            finally:
+                polls = [int(proc.communicate(timeout=30)[0] or 0)] if proc else [0]
+                srv.close()
+                L.loop.stop()
+                L.close()
+        h = L.loop.stats.hist
+        label = f"status polled at 100 Hz ({polls[0]} replies)" if polled else "no client"
+        t.add("control socket", f"loop wake p99, {label}", h["wake"].percentile(99) * 1e6, "us",
+              f"{L.loop.stats.overruns} overruns in {seconds:g} s")
+
+
 SECTIONS = [bench_controllers, bench_plant, bench_cia402_vs_canopen, bench_protocol_codecs, bench_cycle,
-            bench_wake, bench_busload, bench_recording]
+            bench_wake, bench_busload, bench_recording, bench_socket]
 
 
 def main(quick: bool = False, json_path: str | None = None, markdown: bool = True) -> int:

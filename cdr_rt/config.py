@@ -274,7 +274,8 @@ class LoopConfig:
     cpu_affinity: tuple[int, ...] | None = spec(None, doc="CPUs to pin the loop to; null = leave")
     lock_memory: bool = spec(False, doc="mlockall(MCL_CURRENT|MCL_FUTURE)")
     gc: Literal["normal", "freeze", "disable"] = spec("freeze", doc="garbage collector while running")
-    switch_interval: float = spec(0.0005, in_range(1e-6, 0.1), doc="sys.setswitchinterval while running [s]")
+    switch_interval: float = spec(0.0001, in_range(1e-6, 0.1),
+                                  doc="sys.setswitchinterval while running [s]: bounds how long another thread can hold the GIL")
 
 
 @dataclass(frozen=True)

@@ -256,16 +256,20 @@ class Daemon:
         self.control_error: BaseException | None = None
         self.ready = False
         self.swap_log: list[dict] = []
+        self._status_snapshot: tuple[float, dict] | None = None
 
     # -------------------------------------------------------------- requests
     def handle(self, req: dict) -> dict:
         cmd = req["cmd"]
         loop = self.loop
         if cmd == "status":
-            st = loop.status()
-            st["tracking"] = loop.tracking()
-            st["ok"] = True
-            return st
+            # a snapshot the supervisor refreshes every 0.1 s: a client polling fast costs the
+            # process (and so the control thread's share of the GIL) almost nothing
+            snap = self._status_snapshot
+            if snap is None or time.monotonic() - snap[0] > 0.25:
+                self._refresh_status()
+                snap = self._status_snapshot
+            return snap[1]
         if cmd == "swap":
             return self.swap(req.get("file"))
         if cmd == "reset-fault":
@@ -328,6 +332,13 @@ class Daemon:
             return
         res = self.swap(self.run_path, cfg=new.controller)
         log.info("SIGHUP: %s", res)
+
+    def _refresh_status(self) -> None:
+        st = self.loop.status()
+        st["tracking"] = self.loop.tracking()
+        st["ok"] = True
+        st["snapshot_age_limit_s"] = 0.1
+        self._status_snapshot = (time.monotonic(), st)
 
     # -------------------------------------------------------------- lifecycle
     def _control_thread(self) -> None:
@@ -409,6 +420,8 @@ class Daemon:
         last_cycle = -1
         while not self.stop_event.wait(0.05):
             now = time.monotonic()
+            if self._status_snapshot is None or now - self._status_snapshot[0] >= 0.1:
+                self._refresh_status()
             if self.hup.is_set():
                 self.hup.clear()
                 self.reload()

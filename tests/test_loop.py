@@ -298,12 +298,12 @@ def _e2e_rms_after_1s(L, seconds):
 def test_end_to_end_case1_matches_the_study(launched, protocol):
     """Case 1 through the full CAN loop vs the study runner with the same pipeline.
 
-    The study runner is given what the wire adds: the one-cycle-old feedback of CiA 402 and MIT
-    (sensor delay 1 and TDE delay 2), and the protocol's position and torque steps. Measured
-    RMS after 1 s [deg] (loop / matched study): cia402 0.0876/0.0883, 0.0871/0.0856;
-    odrive 0.0046/0.0056, 0.0049/0.0055; mit 0.180/0.113, 0.097/0.099 (MIT truncates the
-    torque code toward -T_MAX, a bias the study's rounding quantizer does not model).
-    Against the ideal-sensor study (0.0056/0.0055) cia402 and mit are ~16-30x worse.
+    The run files use pid_nftsm_robot (paper gains + velocity and Nhat filters). The study
+    runner is given what the wire adds: the one-cycle-old feedback of CiA 402 and MIT (sensor
+    delay 1, TDE delay 2) and the protocol's position and torque steps. Measured RMS after 1 s
+    [deg], loop / matched study: cia402 0.0550/0.0565, 0.0573/0.0560; mit 0.0764/0.0761,
+    0.0569/0.0606; odrive 0.0361/0.0362, 0.0370/0.0371. Against the plain study (0.036/0.037)
+    the one-cycle pipeline and the quantisation cost cia402 and mit 50-110 %.
     """
     L = started(launched, protocol)
     got = _e2e_rms_after_1s(L, 20.0)
@@ -316,5 +316,4 @@ def test_end_to_end_case1_matches_the_study(launched, protocol):
     if d.torque_resolution():
         ov["robot.plant.actuator.quantization"] = d.torque_resolution()
     want = np.array(simulate(with_overrides(run, ov), record=False).metrics[0]["rms_deg_after_1s"])
-    bound = 0.75 if protocol == "mit" else 0.25
-    assert np.all(np.abs(got - want) <= bound * want), (got, want)
+    assert np.all(np.abs(got - want) <= 0.25 * want), (got, want)
