@@ -150,8 +150,9 @@ def test_daemon_lifecycle(tmp_path):
         assert not r["ok"] and "gains.rho1" in r["error"]
         r = request(str(sock), {"cmd": "swap", "file": str(tmp_path / "missing.yaml")})
         assert not r["ok"] and "file not found" in r["error"]
-        s3 = status(sock)
-        assert s3["cycle"] > s2["cycle"] and s3["controller"] == "pid" and s3["fault"] is None
+        # (status is a snapshot at most 0.1 s old: wait for the next one)
+        s3 = wait_for(lambda: (st := status(sock)) and st["cycle"] > s2["cycle"] and st, what="cycles")
+        assert s3["controller"] == "pid" and s3["fault"] is None
 
         # swap mid-run: bumpless. (A PID with other gains: on this machine's wall-clock jitter the
         # TDE controllers lose stability within a second, which is a separate, measured finding.)
@@ -161,7 +162,7 @@ def test_daemon_lifecycle(tmp_path):
         r = request(str(sock), {"cmd": "swap", "file": str(other)})
         assert r["ok"] and r["controller"] == "pid"
         swap_cycle = r["cycle"]
-        assert status(sock)["swaps"] == 1
+        wait_for(lambda: (st := status(sock)) and st["swaps"] == 1, what="the swap in status")
 
         # SIGHUP with an invalid run file: rejected, the running controller stays
         run.write_text(run.read_text().replace("pid.yaml", "does-not-exist.yaml"))

@@ -317,3 +317,46 @@ def test_end_to_end_case1_matches_the_study(launched, protocol):
         ov["robot.plant.actuator.quantization"] = d.torque_resolution()
     want = np.array(simulate(with_overrides(run, ov), record=False).metrics[0]["rms_deg_after_1s"])
     assert np.all(np.abs(got - want) <= 0.25 * want), (got, want)
+
+
+def test_torque_rate_limit_is_applied_and_counted(launched):
+    L = started(launched, "odrive", **{"robot.joints.0.limits.torque_rate": 1000.0})   # 1 N m per cycle
+    run_cycles(L, 20)
+    taus = []
+    _patch(L.loop.ctrl, "update", lambda orig, m, r: orig(m, r) * 0 + np.array([100.0, 5.0]))
+    for _ in range(10):
+        L.loop.cycle()
+        taus.append(L.loop.tau.copy())
+    d = np.abs(np.diff(np.array(taus)[:, 0]))
+    assert np.all(d <= 1.0 + 1e-9) and L.loop.safety.rate_limited[0] >= 9 and L.loop.safety.rate_limited[1] == 0
+
+
+def test_overrun_log_is_rate_limited(caplog):
+    import logging
+
+    from cdr_rt.loop import RateLimitedLog
+
+    rl = RateLimitedLog(1.0)
+    with caplog.at_level(logging.WARNING, logger="cdr_rt.loop"):
+        for i in range(1000):
+            rl("overrun", i * 0.001, logging.WARNING, "overrun at %d", i)   # 1000 in one second
+        rl("overrun", 1.5, logging.WARNING, "overrun at %d", 1500)
+    msgs = [r.getMessage() for r in caplog.records]
+    assert len(msgs) == 2 and "999 similar suppressed" in msgs[1]
+
+
+def test_real_time_settings_are_reported_never_silent():
+    from cdr_rt.config import LoopConfig
+    from cdr_rt.timing import apply_rt_settings, restore_rt_settings
+
+    cfg = LoopConfig(rt_priority=10, cpu_affinity=(0,), lock_memory=False, gc="freeze")
+    try:
+        reports = apply_rt_settings(cfg)
+    finally:
+        restore_rt_settings(cfg)
+        import os
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(0, set(range(os.cpu_count())))
+    names = {r.setting for r in reports}
+    assert {"SCHED_FIFO", "cpu_affinity", "gc", "switch_interval"} <= names
+    assert all(r.detail for r in reports)        # applied or refused, each with its reason
