@@ -92,26 +92,48 @@ class Recorder:
                     self.w.flush()
                 last_flush = time.monotonic()
 
+    def _template(self) -> str:
+        """One %-format string per message: ~4x cheaper than building a dict for json.dumps,
+        which matters because this thread shares the interpreter with the control loop."""
+        n = self.n
+
+        def vec():
+            return "[" + ",".join(["%.9g"] * n) + "]"
+        parts = ['{"t":%.9g,"cycle":%d']
+        for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat"):
+            parts.append(f'"{name}":' + vec())
+        parts.append('"timing":{"wake":%.6g,"read":%.6g,"compute":%.6g,"write":%.6g,"cycle":%.6g}')
+        parts.append('"fault":%s,"clamped":%d,"unowned":%d}')
+        return ",".join(parts)
+
     def drain(self) -> int:
         rows = self.ring.drain()
         if not len(rows):
             return 0
-        n, c = self.n, self._cols
+        if not hasattr(self, "_tpl"):
+            self._tpl = self._template()
+            n, c = self.n, self._cols
+            vec_cols = [c[f"{name}{j}"] for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat")
+                        for j in range(n)]
+            self._order = [c["t"], c["cycle"]] + vec_cols + [c[k] for k in ("wake", "read", "compute", "write",
+                                                                              "cycle_time")]
+        c = self._cols
+        tpl = self._tpl
+        vals = rows[:, self._order]
+        faults = rows[:, c["fault"]] > 0
+        clamped = rows[:, c["clamped"]].astype(int)
+        unowned = rows[:, c["unowned"]].astype(int)
+        finite = np.isfinite(vals).all(axis=1)
         with self._lock:
-            for row in rows:
-                t = float(row[c["t"]])
-                msg: dict[str, Any] = {"t": t, "cycle": int(row[c["cycle"]])}
-                for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat"):
-                    msg[name] = [_num(row[c[f"{name}{j}"]]) for j in range(n)]
-                msg["timing"] = {k: _num(row[c[col]]) for k, col in
-                                 (("wake", "wake"), ("read", "read"), ("compute", "compute"), ("write", "write"),
-                                  ("cycle", "cycle_time"))}
-                msg["fault"] = bool(row[c["fault"]] > 0)
-                msg["clamped"] = int(row[c["clamped"]])
-                msg["unowned"] = int(row[c["unowned"]])
-                data = json.dumps(msg, separators=(",", ":")).encode()
-                ts = self._t_wall0 + int(t * 1e9)
-                self.w.add_message(self.state_ch, ts, data, ts, sequence=msg["cycle"])
+            for i in range(len(rows)):
+                v = vals[i].tolist()
+                v[1] = int(v[1])
+                text = tpl % (*v, "true" if faults[i] else "false", clamped[i], unowned[i])
+                if not finite[i]:     # JSON has no NaN or inf (no key contains "nan" or "inf")
+                    text = text.replace("-inf", "null").replace("nan", "null").replace("inf", "null")
+                data = text.encode()
+                ts = self._t_wall0 + int(v[0] * 1e9)
+                self.w.add_message(self.state_ch, ts, data, ts, sequence=v[1])
                 self.messages += 1
                 self.bytes += len(data)
         return len(rows)
