@@ -417,7 +417,35 @@ def bench_socket(t: Table, quick: bool) -> None:
               f"{L.loop.stats.overruns} overruns in {seconds:g} s")
 
 
-SECTIONS = [bench_controllers, bench_plant, bench_cia402_vs_canopen, bench_protocol_codecs, bench_cycle,
+def bench_sweep(t: Table, quick: bool) -> None:
+    import concurrent.futures as cf
+
+    from . import sweep as S
+    from .study import simulate, with_overrides
+
+    n, dur = (100, 2.0) if quick else (1000, 20.0)
+    base = with_overrides(_run_cfg("study_case1"), {"case.duration": dur})
+    params = [S.Param.parse("controller.gains.kp=40:120:10"), S.Param.parse(f"controller.gains.ki=2:10:{n // 10}")]
+    overrides = S.grid(params)
+    seeds = S.trial_seeds(0, len(overrides))
+    workers = os.cpu_count() or 1
+    with cf.ProcessPoolExecutor(max_workers=workers) as ex:
+        t0 = time.perf_counter()
+        S.execute(base, overrides, seeds, ex, batch=max(1, len(overrides) // (4 * workers)))
+        wall = time.perf_counter() - t0
+    k = 3
+    t0 = time.perf_counter()
+    for i in range(k):
+        simulate(with_overrides(base, overrides[i]), record=False)
+    single = (time.perf_counter() - t0) / k
+    t.add("sweep", f"{len(overrides)}-trial sweep, {dur:g} s case 1 each, local pool ({workers} workers)",
+          len(overrides) * dur / wall, "sim s/wall s", f"{wall:.1f} s wall")
+    t.add("sweep", "trials per minute, local pool", 60 * len(overrides) / wall, "trials/min")
+    t.add("sweep", "sweep / looped single runs (wall per trial)", (wall / len(overrides)) / single, "ratio",
+          "lower is better")
+
+
+SECTIONS = [bench_controllers, bench_plant, bench_sweep, bench_cia402_vs_canopen, bench_protocol_codecs, bench_cycle,
             bench_wake, bench_busload, bench_recording, bench_socket]
 
 

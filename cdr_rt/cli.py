@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+import time
 from pathlib import Path
 
 import yaml
@@ -154,6 +156,126 @@ def _probe(args) -> int:
     return 0
 
 
+def _load_or_exit(path: str):
+    from .config import load_run
+    from .schema import ConfigError
+
+    try:
+        return load_run(path)
+    except ConfigError as exc:
+        for i in exc.issues:
+            print(f"error: {i}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _sweep(args) -> int:
+    from . import sweep as S
+
+    base = _load_or_exit(args.config)
+    try:
+        params = [S.Param.parse(p) for p in args.param]
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not params:
+        print("error: give at least one --param NAME=LO:HI:N", file=sys.stderr)
+        return 2
+    overrides = S.random_trials(params, args.random, args.seed) if args.random else S.grid(params)
+    seeds = S.trial_seeds(args.seed, len(overrides))
+    executor, client = S.make_executor(args.workers, args.dask)
+    t0 = time.monotonic()
+    try:
+        metrics = S.execute(base, overrides, seeds, executor, args.batch, S.progress_bar)
+    finally:
+        executor.shutdown()
+        if client is not None:
+            client.close()
+    wall = time.monotonic() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    header, data = S.rows(overrides, seeds, metrics)
+    table = out / f"sweep.{args.format}"
+    S.write_table(table, header, data)
+    S.sweep_plot(out / "sweep.png", params, overrides, metrics)
+    sim_s = len(overrides) * base.case.duration
+    best = min(range(len(metrics)), key=lambda i: S.score(metrics[i]))
+    print(f"{len(overrides)} trials in {wall:.1f} s ({sim_s / wall:.1f} simulated s per wall s); "
+          f"{sum(bool(m.get('diverged')) for m in metrics)} diverged")
+    print(f"best: {overrides[best]} -> RMS after 1 s {S.score(metrics[best]):.5f} deg (substitute rigid part)")
+    print(f"wrote {table} and {out / 'sweep.png'}")
+    return 0
+
+
+def _robustness(args) -> int:
+    import numpy as np
+
+    from . import sweep as S
+    from .compare import CONFIGS
+
+    base = _load_or_exit(args.config)
+    overrides = S.robustness_trials(base, args.trials, args.seed)
+    seeds = S.trial_seeds(args.seed, len(overrides))
+    executor, client = S.make_executor(args.workers, args.dask)
+    results = {}
+    try:
+        for name in args.controllers.split(","):
+            run = S.with_controller(base, name.strip(), CONFIGS / "controllers")
+            results[name] = (run, S.execute(run, overrides, seeds, executor, args.batch, S.progress_bar))
+    finally:
+        executor.shutdown()
+        if client is not None:
+            client.close()
+    print(f"Monte Carlo over {args.trials} plants (masses +-30 %, friction x0.5-2, cable stiffness +-50 %, "
+          f"disturbance 0-10 N m, encoder {S.ENCODER_BITS}); substitute rigid part")
+    print(f"{'controller':<16} {'median':>10} {'p95':>10} {'worst':>10} {'failure rate':>13}   RMS after 1 s [deg]")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    for name, (run, ms) in results.items():
+        s = np.array([S.score(m) for m in ms])
+        fail = np.array([S.failed(m, run) for m in ms])
+        ok = s[np.isfinite(s)]
+        med, p95, worst = (np.median(ok), np.percentile(ok, 95), ok.max()) if len(ok) else (np.inf,) * 3
+        summary[name] = {"median": med, "p95": p95, "worst": worst, "failure_rate": float(fail.mean())}
+        print(f"{name:<16} {med:>10.4f} {p95:>10.4f} {worst:>10.4f} {100 * fail.mean():>12.1f}%")
+        header, data = S.rows(overrides, seeds, ms)
+        S.write_table(out / f"robustness_{name}.csv", header, data)
+    from .figures import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.boxplot([[x for x in (S.score(m) for m in ms) if math.isfinite(x)] for _, ms in results.values()],
+               tick_labels=list(results))
+    ax.set_yscale("log")
+    ax.set_ylabel("RMS error after 1 s [deg]")
+    ax.set_title(f"robustness, {args.trials} plants (substitute rigid part)")
+    fig.tight_layout()
+    fig.savefig(out / "robustness.png", dpi=90)
+    (out / "robustness.json").write_text(__import__("json").dumps(summary, indent=1))
+    print(f"wrote {out}/robustness.png, robustness.json and the per-trial tables")
+    return 0
+
+
+def _tune(args) -> int:
+    from . import sweep as S
+
+    base = _load_or_exit(args.config)
+    if args.duration:
+        from .study import with_overrides
+
+        base = with_overrides(base, {"case.duration": args.duration})
+    executor, client = S.make_executor(args.workers, args.dask)
+    try:
+        tuned, history = S.tune(base, executor)
+    finally:
+        executor.shutdown()
+    out = Path(args.out)
+    S.write_controller(out, tuned.controller)
+    print(f"before: {history[0][2]:.5f} deg, after: {history[-1][2]:.5f} deg (RMS after 1 s, mean of joints, "
+          f"{base.case.name}, substitute rigid part); wrote {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="cdr-rt", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -176,6 +298,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--no-markdown", action="store_true", help="do not rewrite BENCHMARKS.md")
     p.set_defaults(func=_bench)
+
+    def executor_args(p):
+        p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPUs)")
+        p.add_argument("--dask", default=None, help="submit to an existing Dask cluster at this address")
+        p.add_argument("--batch", type=int, default=64, help="trials per worker task (numpy-batched)")
+
+    p = sub.add_parser("sweep", help="grid or random sweep of closed-loop simulations")
+    p.add_argument("config")
+    p.add_argument("--param", action="append", default=[], help="NAME=LO:HI:N (any config key)")
+    p.add_argument("--random", type=int, default=0, help="N random samples instead of the grid")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/sweep")
+    p.add_argument("--format", choices=("csv", "parquet"), default="csv")
+    executor_args(p)
+    p.set_defaults(func=_sweep)
+
+    p = sub.add_parser("robustness", help="Monte Carlo over plant uncertainty, per controller")
+    p.add_argument("config")
+    p.add_argument("--trials", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--controllers", default="pid_nftsm,wang_nftsm,van_pid_nftsm")
+    p.add_argument("--out", default="out/robustness")
+    executor_args(p)
+    p.set_defaults(func=_robustness)
+
+    p = sub.add_parser("tune", help="the paper's gain-selection guideline on the simulator")
+    p.add_argument("config")
+    p.add_argument("--out", default="tuned_pid_nftsm.yaml")
+    p.add_argument("--duration", type=float, default=None, help="shorter case for a faster tune")
+    executor_args(p)
+    p.set_defaults(func=_tune)
 
     p = sub.add_parser("probe", help="list the drives that answer on a bus")
     p.add_argument("--bus", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:can0 or cdr_sim:paper-2dof")

@@ -1,0 +1,4 @@
+robot: ../robots/paper_2dof.yaml
+controller: ../controllers/pid_nftsm.yaml
+case: ../cases/case1.yaml
+loop: {clock: lockstep}
