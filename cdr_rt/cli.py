@@ -330,6 +330,12 @@ def main(argv: list[str] | None = None) -> int:
     executor_args(p)
     p.set_defaults(func=_tune)
 
+    p = sub.add_parser("faults", help="every fault scenario on each protocol, lockstep, one table")
+    p.add_argument("--json", default=None)
+    p.add_argument("--only", default="", help="comma-separated fault kinds")
+    p.set_defaults(func=lambda a: __import__("cdr_rt.faults", fromlist=["main"]).main(
+        a.json, [k for k in a.only.split(",") if k]))
+
     p = sub.add_parser("probe", help="list the drives that answer on a bus")
     p.add_argument("--bus", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:can0 or cdr_sim:paper-2dof")
     p.add_argument("--option", action="append", default=[], help="bus option KEY=VALUE (host, port, bitrate)")

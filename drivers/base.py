@@ -104,6 +104,7 @@ class Driver:
         self.fault: DriverFault | None = None
         self.enabled = False
         self.frames_rejected = 0
+        self.out_of_order = 0
 
     # -- dispatch
     def owns(self, msg: can.Message) -> bool:  # pragma: no cover - abstract

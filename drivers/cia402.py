@@ -168,6 +168,9 @@ class Cia402Driver(Driver):
         try:
             if cob == TPDO1:
                 sw, pos, trq = decode_tpdo1(data)
+                if msg.timestamp and msg.timestamp < self.feedback.sample_time:
+                    self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
+                    return
                 self._status(sw)
                 fb = self.feedback
                 fb.position = self.units.joint_angle(pos * self.rad_per_count)

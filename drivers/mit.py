@@ -106,6 +106,9 @@ class MitDriver(Driver):
                 and msg.data[0] == self.node_id)
 
     def handle(self, msg: can.Message, now: float) -> None:
+        if msg.timestamp and msg.timestamp < self.feedback.sample_time:
+            self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
+            return
         try:
             _, p, v, t, temp, err = unpack_reply(bytes(msg.data), self.r)
         except ProtocolError as exc:

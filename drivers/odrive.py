@@ -107,6 +107,9 @@ class OdriveDriver(Driver):
                                 f"axis left CLOSED_LOOP_CONTROL (state {AXIS_STATES.get(state, state)})")
             elif cmd == GET_ENCODER_ESTIMATES:
                 pos, vel = decode_f32x2(data, "encoder estimates")
+                if msg.timestamp and msg.timestamp < self.feedback.sample_time:
+                    self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
+                    return
                 fb = self.feedback
                 fb.position = self.units.joint_angle(pos * TWO_PI)
                 fb.velocity = self.units.joint_velocity(vel * TWO_PI)

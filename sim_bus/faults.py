@@ -1,0 +1,178 @@
+"""Fault injection in the simulated bus: seeded, per run, counted.
+
+A FaultInjector sits on a SimRobot's frame hooks (every frame the drives send towards the
+service passes it) and on the twins (encoder and drive faults). Each scenario starts at a
+given simulated time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+
+@dataclass
+class FaultSpec:
+    kind: str                   # see KINDS
+    start: float = 1.0          # simulated time the fault begins [s]
+    duration: float = math.inf  # how long it lasts [s]
+    joint: int = 0              # which joint's drive (where it applies)
+    rate: float = 0.0           # probability per frame (random loss, duplicates, jitter)
+    cycles: int = 0             # burst length, in control periods
+    counts: int = 0             # encoder spike size, in the protocol's position steps
+    seed: int = 0
+
+
+KINDS = ("loss_random", "loss_burst", "duplicate", "jitter", "reorder", "corrupt_dlc", "corrupt_id",
+         "corrupt_payload", "stuck_encoder", "encoder_spike", "encoder_wrap", "drive_fault", "silent_drive",
+         "reboot")
+
+
+class FaultInjector:
+    def __init__(self, sim, spec: FaultSpec):
+        if spec.kind not in KINDS:
+            raise ValueError(f"unknown fault kind {spec.kind!r}; known: {', '.join(KINDS)}")
+        self.sim = sim
+        self.spec = spec
+        self.rng = np.random.default_rng(spec.seed)
+        self.dropped = 0
+        self.injected = 0
+        self.held: list[tuple[str, can.Message]] = []
+        self._done = False
+        self._twin = sim.twins[spec.joint]
+        self._ids = self._feedback_ids()
+        sim.frame_hooks.append(self.hook)
+        self._orig_on_period = self._twin.on_period
+        self._twin.on_period = self._on_period
+        self.events: list[dict[str, Any]] = []
+
+    def _feedback_ids(self) -> set[int]:
+        tw = self._twin
+        n = tw.node_id
+        if tw.protocol == "cia402":
+            return {0x180 + n}
+        if tw.protocol == "odrive":
+            return {(n << 5) | 0x009}
+        return {tw.host_id}
+
+    def _mine(self, msg: can.Message) -> bool:
+        if msg.arbitration_id not in self._ids:
+            return False
+        if self._twin.protocol == "mit":
+            return len(msg.data) > 0 and msg.data[0] == self._twin.node_id
+        return True
+
+    def active(self) -> bool:
+        t = self.sim.t
+        return self.spec.start <= t < self.spec.start + self.spec.duration
+
+    def _event(self, what: str) -> None:
+        if not self.events or self.events[-1]["what"] != what:
+            self.events.append({"t": self.sim.t, "what": what})
+
+    # ------------------------------------------------------------ frames towards the service
+    def hook(self, channel: str, msg: can.Message) -> can.Message | None:
+        if not self._mine(msg):
+            return msg
+        if self.held and self.spec.kind == "jitter":
+            # the frame held back last period arrives now, just before this one: one cycle late
+            self._release()
+        if not self.active():
+            return msg
+        k, s = self.spec.kind, self.spec
+        if k == "loss_random" and self.rng.random() < s.rate:
+            self.dropped += 1
+            return None
+        if k == "loss_burst":
+            self.dropped += 1
+            self._event("burst loss")
+            return None
+        if k == "duplicate" and self.rng.random() < (s.rate or 1.0):
+            self.injected += 1
+            for ep in self.sim.endpoints[channel]:
+                ep._push(msg)
+            return msg
+        if k == "reorder" and self.held:
+            # the held frame goes out after this newer one: the two arrive in the wrong order
+            for ep in self.sim.endpoints[channel]:
+                ep._push(msg)
+            self._release()
+            return None
+        if k in ("jitter", "reorder") and self.rng.random() < (s.rate or 0.5):
+            self.held.append((channel, msg))
+            self.injected += 1
+            return None
+        if not self._done and k.startswith("corrupt"):
+            self._done = True
+            self.injected += 1
+            self._event(k)
+            d = bytes(msg.data)
+            if k == "corrupt_dlc":
+                return can.Message(arbitration_id=msg.arbitration_id, data=d[:-1] if len(d) > 1 else d + b"\0",
+                                   is_extended_id=False, timestamp=msg.timestamp)
+            if k == "corrupt_id":
+                return can.Message(arbitration_id=(msg.arbitration_id + 0x40) & 0x7FF, data=d,
+                                   is_extended_id=False, timestamp=msg.timestamp)
+            garbage = self._garbage(d)
+            return can.Message(arbitration_id=msg.arbitration_id, data=garbage, is_extended_id=False,
+                               timestamp=msg.timestamp)
+        return msg
+
+    def _release(self) -> None:
+        held, self.held = self.held, []
+        for ch, m in held:
+            for ep in self.sim.endpoints[ch]:
+                ep._push(m)
+
+    def _garbage(self, d: bytes) -> bytes:
+        """A payload that decodes to a non-finite or out-of-range value for this protocol."""
+        p = self._twin.protocol
+        if p == "odrive":
+            return b"\x00\x00\xc0\x7f" + d[4:]                       # position NaN
+        if p == "cia402":
+            return d[:2] + (0x7FFFFFFF).to_bytes(4, "little", signed=True) + d[6:]   # position at +i32 max
+        return bytes([d[0], 0xFF, 0xFF]) + d[3:]                        # MIT: position at +P_MAX
+
+    # ------------------------------------------------------------ encoder and drive faults
+    def _on_period(self, t: float, q: float, qd: float) -> None:
+        k, s, tw = self.spec.kind, self.spec, self._twin
+        if self.active():
+            if k == "stuck_encoder":
+                if not hasattr(self, "_stuck"):
+                    self._stuck = q
+                    self._event("stuck encoder")
+                q, qd = self._stuck, 0.0
+            elif k == "encoder_spike" and not self._done:
+                self._done = True
+                self._event("encoder spike")
+                q = q + s.counts * self._step()
+            elif k == "encoder_wrap" and tw.protocol == "mit":
+                # move the motor's zero so the reported position crosses +-P_MAX during the run
+                if not hasattr(self, "_wrapped"):
+                    self._wrapped = True
+                    tw.zero = tw.motor_angle() - (tw.r.p - 0.01)
+                    self._event("encoder wrap")
+            elif not self._done and k in ("drive_fault", "silent_drive", "reboot"):
+                self._done = True
+                self._event(k)
+                if k == "drive_fault":
+                    tw.inject_fault(t)
+                elif k == "silent_drive":
+                    tw.silent = True
+                else:
+                    tw.reboot(t) if hasattr(tw, "reboot") else tw.power_on(t)
+        self._orig_on_period(t, q, qd)
+
+    def _step(self) -> float:
+        tw = self._twin
+        j = tw.joint.driver
+        if tw.protocol == "cia402":
+            return 2 * math.pi / (j.cia402.counts_per_rev * j.gear_ratio)
+        if tw.protocol == "mit":
+            return 2 * j.mit.p_max / 65535 / j.gear_ratio
+        return 2 * math.pi / 16384 / j.gear_ratio     # an ODrive's 14-bit encoder, for scale
