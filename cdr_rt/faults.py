@@ -118,6 +118,86 @@ def run_scenario(sc: Scenario | None, protocol: str, duration: float = 3.0, star
         L.close()
 
 
+def run_bus_vanish(protocol: str = "cia402", port: int | None = None) -> dict[str, Any]:
+    """Real time over socketcand: the server is killed mid-run, then comes back.
+
+    Expected: the safe state on the service side within 2 cycles of detecting the loss, no
+    motion when the server returns, and motion again only after an explicit reset (which
+    reconnects and brings the drives up again).
+    """
+    import dataclasses
+    import socket
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from .config import BusConfig
+    from .launch import launch
+
+    if port is None:
+        with socket.socket() as s_:
+            s_.bind(("127.0.0.1", 0))
+            port = s_.getsockname()[1]
+    cfg = CONFIGS / "runs" / f"{RUNS[protocol]}.yaml"
+
+    def serve():
+        p = subprocess.Popen([sys.executable, "-m", "sim_bus.cli", "serve", str(cfg), "--port", str(port)],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        if "socketcand" not in p.stdout.readline():
+            raise RuntimeError("cdr-sim serve did not start")
+        return p
+
+    run = _run(protocol, 1e6)
+    pid = load_section_pid()
+    run = dataclasses.replace(run, controller=pid, loop=dataclasses.replace(run.loop, clock="realtime",
+                                                                              overrun_policy="skip"))
+    buses = {n: BusConfig(interface="socketcand", channel=b.channel,
+                          options={"host": "127.0.0.1", "port": port, "tcp_tune": True})
+             for n, b in run.robot.buses.items()}
+    run = dataclasses.replace(run, robot=dataclasses.replace(run.robot, buses=buses))
+    server = serve()
+    L = launch(run)
+    loop = L.loop
+    th = threading.Thread(target=loop.run, daemon=True)
+    out: dict[str, Any] = {}
+    try:
+        th.start()
+        t0 = time.monotonic()
+        while loop.state != "running" and time.monotonic() - t0 < 10:
+            time.sleep(0.01)
+        time.sleep(0.5)
+        k_kill = loop.k
+        server.kill()
+        server.wait()
+        t0 = time.monotonic()
+        while loop.safety.fault is None and time.monotonic() - t0 < 5:
+            time.sleep(0.005)
+        f = loop.safety.fault
+        out.update(fault=None if f is None else f.cause, fault_cycle=None if f is None else f.cycle,
+                   safe_cycle=loop.safe_since_cycle, cycles_after_kill=None if f is None else f.cycle - k_kill)
+        server = serve()                      # the bus comes back
+        time.sleep(1.0)
+        out["still_faulted_after_return"] = loop.safety.fault is not None and loop.state == "faulted"
+        fut = loop.call_in_loop(loop.reset_fault)
+        out["reset"] = fut.result(timeout=20)
+        time.sleep(0.5)
+        out["running_after_reset"] = loop.state == "running" and all(d.enabled for d in loop.drivers)
+    finally:
+        loop.request_stop()
+        th.join(10)
+        loop.stop()
+        L.close()
+        server.kill()
+    return out
+
+
+def load_section_pid():
+    from .config import load_section
+
+    return load_section("controller", CONFIGS / "controllers" / "pid.yaml", 2)
+
+
 def judge(sc: Scenario, protocol: str, r: dict, clean: dict) -> tuple[str, bool, str]:
     exp = sc.expect(protocol)
     if r["fault"] is None:
@@ -166,6 +246,17 @@ def main(json_path: str | None = None, only: list[str] | None = None) -> int:
                   f"{r['frames_lost']:>5}  {'PASS' if ok else 'FAIL'} {detail}")
             rows.append({"scenario": sc.name, "kind": sc.kind, "protocol": p, "expected": sc.expect(p),
                          "observed": observed, "pass": ok, **r})
+    if not only or "bus_vanish" in only:
+        r = run_bus_vanish("cia402")
+        ok = (r["fault"] in ("bus_error", "stale_feedback") and r["safe_cycle"] is not None
+              and r["safe_cycle"] - r["fault_cycle"] <= 2 and r["still_faulted_after_return"]
+              and r["running_after_reset"])
+        failed += not ok
+        print(f"{'bus vanishes and comes back (real time)':<44} {'cia402':<8} {SAFE:<28} "
+              f"{'safe state (' + str(r['fault']) + ')':<34} {r['safe_cycle'] - r['fault_cycle'] if r['fault'] else '-':>14} "
+              f"{'-':>14} {'-':>5}  {'PASS' if ok else 'FAIL'} no motion on return; reset reconnects")
+        rows.append({"scenario": "bus vanishes and comes back", "kind": "bus_vanish", "protocol": "cia402",
+                     "expected": SAFE, "pass": ok, **r})
     if json_path:
         Path(json_path).write_text(json.dumps(rows, indent=1))
     print(f"{len(rows) - failed}/{len(rows)} scenarios passed (torque limit {clean['cia402']['limit']:g} N m; "

@@ -43,6 +43,13 @@ class Launched:
             s.unregister()
 
 
+def bus_kwargs(b) -> dict:
+    kwargs = dict(b.options)
+    if b.interface not in ("cdr_sim", "socketcand", "virtual"):
+        kwargs.setdefault("bitrate", b.bitrate)
+    return kwargs
+
+
 def open_buses(run: RunConfig, realtime_sim: bool) -> tuple[dict[str, can.BusABC], list]:
     sims = []
     buses: dict[str, can.BusABC] = {}
@@ -57,10 +64,7 @@ def open_buses(run: RunConfig, realtime_sim: bool) -> tuple[dict[str, can.BusABC
             sims.append(robot)
     try:
         for name, b in run.robot.buses.items():
-            kwargs = dict(b.options)
-            if b.interface not in ("cdr_sim", "socketcand", "virtual"):
-                kwargs.setdefault("bitrate", b.bitrate)
-            buses[name] = can.Bus(interface=b.interface, channel=b.channel, **kwargs)
+            buses[name] = can.Bus(interface=b.interface, channel=b.channel, **bus_kwargs(b))
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         for bus in buses.values():
             bus.shutdown()
@@ -83,7 +87,11 @@ def launch(run: RunConfig) -> Launched:
         raise StartupError("loop.clock lockstep needs every bus on the simulator (interface cdr_sim)")
     buses, sims = open_buses(run, realtime_sim=not lockstep)
     drivers = [make_driver(j, run.loop.period) for j in run.robot.joints]
-    ios = {name: BusIO(name, bus, [d for d, j in zip(drivers, run.robot.joints) if j.bus == name])
+    def opener(name: str):
+        b = run.robot.buses[name]
+        return lambda: can.Bus(interface=b.interface, channel=b.channel, **bus_kwargs(b))
+
+    ios = {name: BusIO(name, bus, [d for d, j in zip(drivers, run.robot.joints) if j.bus == name], opener(name))
            for name, bus in buses.items()}
     if lockstep:
         from sim_bus.world import LockstepClock, lookup

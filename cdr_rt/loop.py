@@ -222,6 +222,8 @@ class ControlLoop:
         # ---- read
         for io in self.buses.values():
             io.drain(now)
+            if io.broken:
+                self.safety.trip(BUS_ERROR, None, f"bus {io.name} lost: {io.last_error}", self.k, t)
             if io.protocol_errors:
                 d, exc = io.protocol_errors[0]
                 io.protocol_errors.clear()
@@ -264,9 +266,10 @@ class ControlLoop:
                 if any_stale:
                     gap = np.where(stale, T, gap)
                 if not ((gap > 0.95 * T) & (gap < 1.05 * T)).all():
-                    # trust a measured spacing between half a period and ten; outside that (a
-                    # repeat at start-up, a burst) the nominal period is the better guess
-                    dt = np.where((gap >= 0.5 * T) & (gap <= 10 * T), gap, T)
+                    # trust a measured spacing of half a period or more (a stall of 50 ms is 50 ms
+                    # of motion: dividing it by T reads as a 50x velocity, measured in a soak);
+                    # below that (a repeat at start-up, a burst) the nominal period is the better guess
+                    dt = np.where(gap >= 0.5 * T, np.minimum(gap, 1.0), T)
             qd, qdd = self.diff.update(q, dt)
             if any_stale:
                 self._q_fresh = np.where(stale, self._q_fresh, q)
@@ -362,6 +365,8 @@ class ControlLoop:
             d.clear_fault()
         for io in self.buses.values():
             io.protocol_errors.clear()
+            if io.broken:
+                io.reopen()            # only on an explicit reset: a reconnect never resumes motion
         if self.reaction_done or not all(d.enabled for d in self.drivers):
             self.session.bring_up(self.drivers)
         self.safety.reset()

@@ -29,9 +29,12 @@ class BringupError(RuntimeError):
 class BusIO:
     """One python-can bus and the drivers on it."""
 
-    def __init__(self, name: str, bus: can.BusABC, drivers: Iterable[Driver]):
+    def __init__(self, name: str, bus: can.BusABC, drivers: Iterable[Driver],
+                 opener: Callable[[], can.BusABC] | None = None):
         self.name = name
         self.bus = bus
+        self.opener = opener          # reopens the bus after it vanished (explicit reset only)
+        self.broken = False
         self.drivers = list(drivers)
         self.needs_sync = any(d.protocol == "cia402" for d in self.drivers)
         self.unowned = 0
@@ -46,7 +49,12 @@ class BusIO:
         n = 0
         recv = self.bus.recv
         while n < limit:
-            msg = recv(0.0)
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:
+                self.broken = True
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                break
             if msg is None:
                 break
             n += 1
@@ -73,8 +81,23 @@ class BusIO:
             except (can.CanError, OSError) as exc:  # ENOBUFS under load, a vanished socketcand server
                 self.send_errors += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
+                self.broken = not isinstance(exc, can.CanOperationError) or "No buffer" not in str(exc)
                 ok = False
         return ok
+
+    def reopen(self) -> None:
+        """Replace a bus that vanished (a socketcand server that died) with a fresh connection."""
+        if self.opener is None:
+            raise BringupError(f"bus {self.name}: cannot reopen ({self.last_error})")
+        try:
+            self.bus.shutdown()
+        except Exception:  # the old connection is gone anyway
+            pass
+        try:
+            self.bus = self.opener()
+        except (can.CanError, OSError, ValueError) as exc:
+            raise BringupError(f"bus {self.name}: still unreachable: {exc}") from None
+        self.broken = False
 
     def sync(self) -> None:
         if self.needs_sync:

@@ -24,3 +24,11 @@ def test_faults_cli_table(tmp_path, capsys):
     assert F.main(str(tmp_path / "f.json"), only=["drive_fault", "duplicate"]) == 0
     out = capsys.readouterr().out
     assert "drive fault" in out and "PASS" in out and "6/6 scenarios passed" in out
+
+
+def test_bus_vanishes_and_comes_back():
+    r = F.run_bus_vanish("cia402")
+    assert r["fault"] in ("bus_error", "stale_feedback"), r
+    assert r["safe_cycle"] - r["fault_cycle"] <= 2
+    assert r["still_faulted_after_return"], r          # no motion when the bus returns
+    assert r["reset"].startswith("reset") and r["running_after_reset"], r   # only an explicit reset
