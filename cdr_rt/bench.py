@@ -167,7 +167,7 @@ def bench_solve_ivp(t: Table, run, quick: bool) -> None:
     rms = np.degrees(np.sqrt(s2 / n_after))
     match = np.max(np.abs(rms - np.array(ours["rms_deg_after_1s"])) / np.array(ours["rms_deg_after_1s"]))
     t.add("plant vs scipy", f"our RK4 closed loop, {dur:g} s case 1", t_ours, "s wall")
-    t.add("plant vs scipy", f"solve_ivp RK45 (rtol 1e-7), same ZOH loop", t_ivp, "s wall",
+    t.add("plant vs scipy", "solve_ivp RK45 (rtol 1e-7), same ZOH loop", t_ivp, "s wall",
           f"tracking RMS differs by {100 * match:.2f} %")
     t.add("plant vs scipy", "solve_ivp / ours", t_ivp / t_ours, "ratio", "higher: ours faster")
 
@@ -227,7 +227,6 @@ def bench_cia402_vs_canopen(t: Table, quick: bool) -> None:
 
 def bench_protocol_codecs(t: Table, quick: bool) -> None:
     """Encode a command + decode a reply for 2 joints, and a full exchange over the simulated bus."""
-    import can
 
     from .launch import launch
 

@@ -61,7 +61,6 @@ def _bench(args) -> int:
 
 
 def _run(args) -> int:
-    import logging
 
     from .compare import CONFIGS
     from .config import load_run

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import (CaseConfig, ControllerConfig, RobotConfig, RunConfig, LoopConfig, SafetyConfig,
-                     apply_overrides, load_section, load_yaml, to_plain)
+from .config import (CaseConfig, ControllerConfig, RunConfig, LoopConfig, SafetyConfig,
+                     apply_overrides, load_section, load_yaml)
 from .schema import Ctx, build
 from .study import StudyResult, simulate
 

@@ -8,10 +8,8 @@ requests the control thread executes at a cycle boundary.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
-import math
 import os
 import selectors
 import signal
@@ -22,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .config import DaemonConfig, RunConfig, load_run, load_section, to_plain
+from .config import RunConfig, load_run, load_section, to_plain
 from .schema import ConfigError
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -125,7 +124,6 @@ def run_bus_vanish(protocol: str = "cia402", port: int | None = None) -> dict[st
     motion when the server returns, and motion again only after an explicit reset (which
     reconnects and brings the drives up again).
     """
-    import dataclasses
     import socket
     import subprocess
     import sys

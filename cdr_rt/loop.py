@@ -13,7 +13,6 @@ import math
 import threading
 import time
 from concurrent.futures import Future
-from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np

@@ -12,7 +12,6 @@ import math
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
 
 import numpy as np
 

@@ -8,7 +8,6 @@ row's result equals the same run done alone.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence

@@ -8,7 +8,7 @@ shared with the simulated firmware twin in sim_bus.firmware).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import ClassVar, Iterable
 
 import can

@@ -8,7 +8,6 @@ feed-forward torque carries the command. Ranges are per motor model, from config
 
 from __future__ import annotations
 
-import math
 
 import can
 

@@ -8,7 +8,6 @@ are queried (with the harmless exit-motor-mode frame) only for the ids given.
 
 from __future__ import annotations
 
-import struct
 import time
 from dataclasses import dataclass, field
 

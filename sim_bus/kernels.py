@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import math
 
-import numpy as np
 
 try:  # pragma: no cover - exercised implicitly by which path runs
     from numba import njit, prange

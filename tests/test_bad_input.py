@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import can
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from cdr_rt.daemon import request
 from cdr_rt.recorder import as_arrays, read_states

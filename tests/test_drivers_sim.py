@@ -77,7 +77,6 @@ def test_cia402_quick_stop_then_disable(launched):
 def test_cia402_rpdo_timeout(launched):
     L = launched("cia402")
     L.loop.start()
-    sim = L.sims[0]
     d0, d1 = L.loop.drivers
     io = L.loop.session.io_of(d0)
     for _ in range(30):   # SYNC without RPDOs: the drive's RPDO timeout trips
@@ -113,7 +112,6 @@ def test_mit_zero_command_before_enable(launched):
     L = launched("mit")
     tw = L.sims[0].twins[0]
     # a stale command left in the motor from an earlier session
-    from drivers import mit as M
     tw.last_cmd = (0.0, 0.0, 0.0, 0.0, 10.0)
     L.loop.start()
     assert tw.motor_mode and abs(tw.joint_torque()) < 0.2     # replayed the zero command, not 10 N m

@@ -1,7 +1,6 @@
 """The control loop, its watchdogs and the safe stop, on the simulated robot."""
 
 import math
-import time
 
 import can
 import numpy as np
@@ -72,7 +71,6 @@ def _spy_commands(L):
     """A bus spy: every torque command frame on the bus, decoded to joint N m."""
     seen = []
     loop = L.loop
-    by_proto = {d.protocol: d for d in loop.drivers}
 
     def hook(channel, msg):
         for d in loop.drivers:
@@ -109,7 +107,6 @@ def test_feedback_loss_watchdog(launched, reaction):
             break
     f = L.loop.safety.fault
     assert f.cause == S.STALE_FEEDBACK and f.joint == "shoulder"
-    k_fault = L.loop.k
     run_cycles(L, 2)
     assert in_safe_state(L, reaction) if reaction == "disable" else \
         abs(L.sims[0].twins[1].joint_torque()) < 0.2

@@ -3,7 +3,6 @@
 import dataclasses
 
 import numpy as np
-import pytest
 
 from sim_bus.plant import Plant
 
@@ -142,7 +141,6 @@ def test_measurement_delay_and_actuator_saturation(run_cfg):
         seen.append(p.measure()[0].copy())
         p.step(np.array([100.0, 1.26]))
         assert p.tau[0].tolist() == [5.0, 1.5]
-    truth_after_1 = None
     p2 = Plant.from_config(dataclasses.replace(cfg, sensor=run_cfg.robot.plant.sensor), 2, T)
     p2.reset(np.zeros(2), np.zeros(2))
     truths = []

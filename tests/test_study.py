@@ -1,13 +1,11 @@
 """The lockstep study runner and `cdr-rt compare`."""
 
-import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from cdr_rt.cli import main
-from cdr_rt.config import load_run
 from cdr_rt.study import simulate, with_overrides
 
 from conftest import CONFIGS, with_controller

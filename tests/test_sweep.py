@@ -1,9 +1,7 @@
 """Sweeps, robustness and tuning: pure trials, identical results wherever they ran."""
 
 import concurrent.futures as cf
-import math
 
-import numpy as np
 import pytest
 
 from cdr_rt import sweep as S

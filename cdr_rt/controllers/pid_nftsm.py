@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..schema import Vec, in_range, nonneg, positive, spec
+from ..schema import Vec, in_range, positive, spec
 from .base import Controller, Measurement, Reference
 from .nftsm import lambdas, surface
 

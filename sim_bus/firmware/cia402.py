@@ -317,7 +317,7 @@ class Cia402Twin(Twin):
 def object_dictionary(node: int, rated_mnm: int = 1000):
     """A canopen ObjectDictionary matching the twin, for third-party masters (tests, bench)."""
     import canopen
-    from canopen.objectdictionary import ODArray, ODRecord, ODVariable, datatypes
+    from canopen.objectdictionary import ODRecord, ODVariable, datatypes
 
     types = {(1, False): datatypes.UNSIGNED8, (2, False): datatypes.UNSIGNED16, (4, False): datatypes.UNSIGNED32,
              (1, True): datatypes.INTEGER8, (2, True): datatypes.INTEGER16, (4, True): datatypes.INTEGER32}
