@@ -260,3 +260,18 @@ def test_systemd_unit_never_restarts_into_motion():
     assert svc["Type"] == "notify" and svc["WatchdogSec"] and svc["CPUSchedulingPolicy"] == "fifo"
     assert svc["LimitRTPRIO"] and svc["LimitMEMLOCK"] and svc["User"] != "root"
     assert svc["Restart"] == "no" and "cdr-rt run" in svc["ExecStart"]
+
+
+def test_status_line_has_the_named_fields(launched):
+    from cdr_rt.daemon import Daemon
+
+    L = launched("cia402")
+    L.loop.start()
+    L.loop.begin()
+    for _ in range(50):
+        L.loop.cycle()
+    d = Daemon(None, L.loop.run_cfg, status_line=True)
+    d.loop = L.loop
+    line = d._line()
+    for field in ("t=", "rms=", "max=", "k3hat=", "p99=", "overruns=", "running"):
+        assert field in line, line

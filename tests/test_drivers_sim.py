@@ -252,3 +252,26 @@ def test_cia402_deaf_drive_stops_by_its_own_life_guard(launched):
     tw.deaf = True                      # hears nothing more from the master
     cycles(L, 150, tau=5.0)
     assert tw.state == "FAULT" and tw.joint_torque() == 0.0
+
+
+@pytest.mark.parametrize("run_name,protocol,mit_ids", [("default", "cia402", []), ("sim_mit", "mit", [1, 2, 5]),
+                                                        ("sim_odrive", "odrive", [])])
+def test_probe_finds_the_twins(run_name, protocol, mit_ids):
+    from cdr_rt.config import load_run
+    from drivers.probe import probe
+    from sim_bus.world import SimRobot
+
+    run = load_run(CONFIGS / "runs" / f"{run_name}.yaml")
+    sim = SimRobot(run.robot, run.case, 0.001, realtime=True).register()
+    sim.start()
+    bus = can.Bus(interface="cdr_sim", channel=run.robot.buses["sim0"].channel)
+    try:
+        found = probe(bus, listen=0.3, mit_ids=mit_ids)
+    finally:
+        bus.shutdown()
+        sim.unregister()
+    assert [(f.protocol, f.node_id) for f in found] == [(protocol, 1), (protocol, 2)]   # not id 5
+    if protocol == "cia402":
+        assert found[0].details["product"] == "0xC402" and "SWITCH ON DISABLED" in found[0].state
+    if protocol == "odrive":
+        assert found[0].state == "IDLE" and found[0].errors == "none"
