@@ -26,7 +26,8 @@ def _check(args) -> int:
                               "has joints, a controller file has type, a case file has reference")])
             if kind == "run":
                 cfg = load_run(f)
-                plain = {k: to_plain(getattr(cfg, k)) for k in ("robot", "controller", "case", "loop", "safety")}
+                plain = {k: to_plain(getattr(cfg, k)) for k in ("robot", "controller", "case", "loop", "safety",
+                                                                 "daemon", "faults")}
                 plain["controller"] = {"type": cfg.controller.type, **plain["controller"]}
             else:
                 cfg = load_section(kind, f, data=data, lines=lines)

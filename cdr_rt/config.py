@@ -296,6 +296,29 @@ class DaemonConfig:
     max_message: int = spec(65536, (lambda v: v >= 256, "must be >= 256"), doc="largest control-socket line [bytes]")
 
 
+FAULT_KINDS = ("loss_random", "loss_burst", "duplicate", "jitter", "reorder", "corrupt_dlc", "corrupt_id",
+               "corrupt_payload", "stuck_encoder", "encoder_spike", "encoder_wrap", "drive_fault", "silent_drive",
+               "reboot")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """A fault the simulated bus injects (simulated robots only; ignored on hardware)."""
+
+    kind: str = spec(REQUIRED, doc="one of " + ", ".join(FAULT_KINDS))
+    start: float = spec(1.0, nonneg(), doc="simulated time it begins [s]")
+    duration: float | None = spec(None, positive(), doc="how long it lasts [s]; null = to the end")
+    joint: int = spec(0, (lambda v: v >= 0, "must be >= 0"), doc="index of the joint whose drive it hits")
+    rate: float = spec(0.0, in_range(0, 1, False, False), doc="probability per frame (loss, duplicates, jitter)")
+    counts: int = spec(0, doc="encoder spike size in position steps")
+    seed: int = spec(0, doc="seed of its random choices")
+
+    def check(self, err) -> None:
+        if self.kind not in FAULT_KINDS:
+            from .schema import _hint
+            err("kind", f"unknown fault kind {self.kind!r}{_hint(self.kind, list(FAULT_KINDS))}")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     robot: RobotConfig
@@ -305,6 +328,7 @@ class RunConfig:
     safety: SafetyConfig
     sources: dict[str, str]
     daemon: DaemonConfig = DaemonConfig()
+    faults: tuple[FaultConfig, ...] = ()
 
     @property
     def n_joints(self) -> int:
@@ -377,7 +401,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     if not isinstance(data, dict):
         raise ConfigError([Issue(str(path), "", 1, "expected a mapping with robot, controller and case")])
     from .schema import _hint
-    allowed = ("robot", "controller", "case", "loop", "safety", "daemon")
+    allowed = ("robot", "controller", "case", "loop", "safety", "daemon", "faults")
     for k in data:
         if k not in allowed:
             top.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
@@ -420,6 +444,9 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
         ctx = Ctx(file, ln or {}, (), prefix, n)
         if key == "controller":
             val = build_controller(d, ctx)
+        elif key == "faults":
+            from .schema import convert
+            val = convert(tuple[FaultConfig, ...], d if d != {} else [], ctx)
         else:
             val = build(SECTIONS[key], d, ctx)
         issues.extend(ctx.issues)
@@ -430,7 +457,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     if issues:
         raise ConfigError(issues)
     run = RunConfig(sections["robot"], sections["controller"], sections["case"], sections["loop"],
-                    sections["safety"], sources, sections["daemon"])
+                    sections["safety"], sources, sections["daemon"], sections.get("faults", ()))
     _check_run(run)
     return run
 

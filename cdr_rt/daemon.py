@@ -393,6 +393,11 @@ class Daemon:
             except Exception:  # pragma: no cover - a vanished bus at exit
                 log.exception("safe stop")
             if self.recorder:
+                for inj in self.launched.injectors:      # what the simulated bus injected, and when
+                    for ev in inj.events:
+                        self.recorder.event("injected_fault", f"{inj.spec.kind}: {ev['what']}",
+                                            {**ev, "kind": inj.spec.kind, "joint": inj.spec.joint,
+                                             "dropped": inj.dropped, "injected": inj.injected})
                 self.recorder.close()
             self.server.close()
             self.notifier.notify("STOPPING=1", "STATUS=stopped")

@@ -32,6 +32,7 @@ class Launched:
     loop: ControlLoop
     buses: dict[str, can.BusABC]
     sims: list = field(default_factory=list)
+    injectors: list = field(default_factory=list)
 
     def close(self) -> None:
         for b in self.buses.values():
@@ -102,4 +103,11 @@ def launch(run: RunConfig) -> Launched:
         clock = WallClock(run.loop.wake, run.loop.spin_margin)
     session = Session(ios, clock, run.loop.period)
     loop = ControlLoop(run, ios, drivers, clock, session)
-    return Launched(loop, buses, sims)
+    launched = Launched(loop, buses, sims)
+    if run.faults:
+        if not sims:
+            log.warning("faults configured but no simulated robot started here: ignored")
+        from sim_bus.faults import from_config
+
+        launched.injectors = [from_config(sims[0], f) for f in run.faults] if sims else []
+    return launched

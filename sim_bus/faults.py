@@ -27,9 +27,12 @@ class FaultSpec:
     seed: int = 0
 
 
-KINDS = ("loss_random", "loss_burst", "duplicate", "jitter", "reorder", "corrupt_dlc", "corrupt_id",
-         "corrupt_payload", "stuck_encoder", "encoder_spike", "encoder_wrap", "drive_fault", "silent_drive",
-         "reboot")
+from cdr_rt.config import FAULT_KINDS as KINDS, FaultConfig
+
+
+def from_config(sim, cfg: FaultConfig) -> "FaultInjector":
+    return FaultInjector(sim, FaultSpec(cfg.kind, cfg.start, math.inf if cfg.duration is None else cfg.duration,
+                                        cfg.joint, cfg.rate, 0, cfg.counts, cfg.seed))
 
 
 class FaultInjector:

@@ -32,3 +32,35 @@ def test_bus_vanishes_and_comes_back():
     assert r["safe_cycle"] - r["fault_cycle"] <= 2
     assert r["still_faulted_after_return"], r          # no motion when the bus returns
     assert r["reset"].startswith("reset") and r["running_after_reset"], r   # only an explicit reset
+
+
+def test_faults_from_the_run_file_are_injected_and_recorded(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from cdr_rt.config import load_run
+    from cdr_rt.recorder import read_states
+    from cdr_rt.schema import ConfigError
+
+    from conftest import CONFIGS, ROOT
+
+    run = tmp_path / "run.yaml"
+    run.write_text(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}\ncontroller: {CONFIGS / 'controllers' / 'pid.yaml'}\n"
+                   f"case: {CONFIGS / 'cases' / 'case1.yaml'}\nloop: {{clock: lockstep}}\n"
+                   f"daemon: {{socket: {tmp_path / 's.sock'}}}\n"
+                   "faults:\n  - {kind: drive_fault, start: 0.5, joint: 1}\n")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(run.read_text().replace("drive_fault", "drive_falt"))
+    with pytest.raises(ConfigError) as exc:
+        load_run(bad)
+    assert "did you mean 'drive_fault'" in str(exc.value)
+    rec, summ = tmp_path / "r.mcap", tmp_path / "s.json"
+    p = subprocess.run([sys.executable, "-m", "cdr_rt.cli", "run", str(run), "--duration", "1.0", "--record", str(rec),
+                        "--json", str(summ)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    faults = json.loads(summ.read_text())["faults"]
+    assert faults and faults[0]["cause"] == "driver_fault" and faults[0]["joint"] == "elbow"
+    _, events = read_states(rec)
+    assert any(e["kind"] == "injected_fault" and "drive_fault" in e["detail"] for e in events)
+    assert any(e["kind"] == "fault" for e in events)
