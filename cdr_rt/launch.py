@@ -56,13 +56,19 @@ def open_buses(run: RunConfig, realtime_sim: bool) -> tuple[dict[str, can.BusABC
     buses: dict[str, can.BusABC] = {}
     sim_names = [n for n, b in run.robot.buses.items() if b.interface == "cdr_sim"]
     if sim_names:
+        from sim_bus.proc import SimProcess
         from sim_bus.world import SimRobot, lookup
 
-        if lookup(run.robot.buses[sim_names[0]].channel) is None:
-            robot = SimRobot(run.robot, run.case, run.loop.period, realtime=realtime_sim).register()
-            if realtime_sim:
-                robot.start()
-            sims.append(robot)
+        first = run.robot.buses[sim_names[0]]
+        if lookup(first.channel) is None and SimProcess.lookup(first.channel) is None:
+            if realtime_sim and first.options.get("process"):
+                # the real-time simulator in its own process: it does not share our interpreter
+                sims.append(SimProcess(run.robot, run.case, run.loop.period))
+            else:
+                robot = SimRobot(run.robot, run.case, run.loop.period, realtime=realtime_sim).register()
+                if realtime_sim:
+                    robot.start()
+                sims.append(robot)
     try:
         for name, b in run.robot.buses.items():
             buses[name] = can.Bus(interface=b.interface, channel=b.channel, **bus_kwargs(b))
@@ -75,6 +81,14 @@ def open_buses(run: RunConfig, realtime_sim: bool) -> tuple[dict[str, can.BusABC
     return buses, sims
 
 
+def _without_process_option(run: RunConfig) -> RunConfig:
+    import dataclasses
+
+    buses = {n: dataclasses.replace(b, options={k: v for k, v in b.options.items() if k != "process"})
+             for n, b in run.robot.buses.items()}
+    return dataclasses.replace(run, robot=dataclasses.replace(run.robot, buses=buses))
+
+
 def launch(run: RunConfig) -> Launched:
     """Open buses and build the loop (drives not yet enabled: call loop.start())."""
     try:
@@ -84,6 +98,9 @@ def launch(run: RunConfig) -> Launched:
     for b in loads:
         log.info("%s", b)
     lockstep = run.loop.clock == "lockstep"
+    if lockstep:
+        # the lockstep clock drives an in-process simulator
+        run = _without_process_option(run)
     if lockstep and any(b.interface != "cdr_sim" for b in run.robot.buses.values()):
         raise StartupError("loop.clock lockstep needs every bus on the simulator (interface cdr_sim)")
     buses, sims = open_buses(run, realtime_sim=not lockstep)

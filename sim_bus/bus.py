@@ -19,8 +19,9 @@ import can
 
 class SimBus(can.BusABC):
     def __init__(self, channel: Any = None, can_filters=None, receive_own_messages: bool = False,
-                 config: str | None = None, realtime: bool = False, **kwargs):
+                 config: str | None = None, realtime: bool = False, process: bool = False, **kwargs):
         from . import world
+        from .proc import SimProcess
 
         if channel is None:
             raise can.CanInitializationError("cdr_sim needs a channel (the simulated robot's bus channel)")
@@ -30,7 +31,7 @@ class SimBus(can.BusABC):
         self._rx: collections.deque = collections.deque()
         self._cv = threading.Condition()
         self._owned = None
-        robot = world.lookup(self.channel)
+        robot = world.lookup(self.channel) or SimProcess.lookup(self.channel)
         if robot is None:
             if config is None:
                 raise can.CanInitializationError(

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -234,9 +235,10 @@ def test_startup_failure_is_one_clear_line(tmp_path):
     run = write_run(tmp_path)
     text = run.read_text().replace(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}", "robot: robot.yaml")
     run.write_text(text)
-    (tmp_path / "robot.yaml").write_text((CONFIGS / "robots" / "paper_2dof.yaml").read_text().replace(
-        "interface: cdr_sim        # the in-process simulated robot; on a robot PC: socketcan / can0",
-        "interface: socketcand\n    options: {host: 127.0.0.1, port: 9}"))
+    robot = (CONFIGS / "robots" / "paper_2dof.yaml").read_text()
+    robot = re.sub(r"interface: cdr_sim.*", "interface: socketcand", robot)
+    robot = re.sub(r"options: \{process: true\}.*", "options: {host: 127.0.0.1, port: 9}", robot)
+    (tmp_path / "robot.yaml").write_text(robot)
     proc = start(tmp_path, run)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 1

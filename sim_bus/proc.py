@@ -1,0 +1,136 @@
+"""The real-time simulated robot in a child process, so it does not share the control loop's
+interpreter (and GIL). Frames cross a pipe as fixed-size records.
+
+Used by `cdr_sim` with `process: true` in the bus options (the default run files do this).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import struct
+import threading
+import time
+
+import can
+
+REC = struct.Struct("<dIBB?8s")      # timestamp, arbitration id, channel index, dlc, extended, data
+
+
+def pack(msg: can.Message, ch: int) -> bytes:
+    d = bytes(msg.data)
+    return REC.pack(msg.timestamp or 0.0, msg.arbitration_id, ch, len(d), msg.is_extended_id, d.ljust(8, b"\0"))
+
+
+def unpack(b: bytes) -> tuple[int, can.Message]:
+    ts, arb, ch, dlc, ext, data = REC.unpack(b)
+    return ch, can.Message(timestamp=ts, arbitration_id=arb, data=data[:dlc], is_extended_id=ext)
+
+
+class _PipeEndpoint:
+    """In the child: an endpoint on one channel whose frames go to the parent."""
+
+    def __init__(self, conn, lock, ch_index: int):
+        self.conn, self.lock, self.ch = conn, lock, ch_index
+        self.receive_own_messages = False
+
+    def _push(self, msg: can.Message) -> None:
+        with self.lock:
+            try:
+                self.conn.send_bytes(pack(msg, self.ch))
+            except (OSError, EOFError):
+                pass
+
+
+def _child(conn, robot_cfg, case_cfg, period: float, channels: list[str]) -> None:
+    from .world import SimRobot
+
+    sim = SimRobot(robot_cfg, case_cfg, period, realtime=True)
+    lock = threading.Lock()
+    eps = [_PipeEndpoint(conn, lock, i) for i in range(len(channels))]
+    for ch, ep in zip(channels, eps):
+        sim.attach(ch, ep)
+    sim.start()
+    conn.send_bytes(b"ready")
+    try:
+        while True:
+            b = conn.recv_bytes()
+            if b == b"stop":
+                break
+            i, msg = unpack(b)
+            sim.deliver(channels[i], msg, eps[i])
+    except (EOFError, OSError):
+        pass
+    finally:
+        sim.stop()
+
+
+class SimProcess:
+    """Parent side: one child per simulated robot; SimBus endpoints share its pipe."""
+
+    _by_channel: dict[str, "SimProcess"] = {}
+
+    def __init__(self, robot_cfg, case_cfg, period: float):
+        self.channels = [b.channel for b in robot_cfg.buses.values()]
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_child, args=(child, robot_cfg, case_cfg, period, self.channels),
+                                name=f"sim-{robot_cfg.name}", daemon=True)
+        self.proc.start()
+        if not self.conn.poll(60) or self.conn.recv_bytes() != b"ready":
+            raise can.CanInitializationError("the simulated robot's process did not start")
+        self.lock = threading.Lock()
+        self.queues: dict[int, list] = {i: [] for i in range(len(self.channels))}
+        self.cv = threading.Condition()
+        self.endpoints: dict[int, list] = {i: [] for i in range(len(self.channels))}
+        self._stop = threading.Event()
+        self.reader = threading.Thread(target=self._read, name="sim-pipe", daemon=True)
+        self.reader.start()
+        for ch in self.channels:
+            SimProcess._by_channel[ch] = self
+        self.realtime = True
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if not self.conn.poll(0.1):
+                    continue
+                b = self.conn.recv_bytes()
+            except (EOFError, OSError):
+                break
+            i, msg = unpack(b)
+            for ep in self.endpoints[i]:
+                ep._push(msg)
+
+    def attach(self, channel: str, endpoint) -> None:
+        self.endpoints[self.channels.index(channel)].append(endpoint)
+
+    def detach(self, channel: str, endpoint) -> None:
+        eps = self.endpoints[self.channels.index(channel)]
+        if endpoint in eps:
+            eps.remove(endpoint)
+
+    def deliver(self, channel: str, msg: can.Message, sender) -> None:
+        i = self.channels.index(channel)
+        msg.timestamp = time.monotonic()
+        for ep in self.endpoints[i]:
+            if ep is not sender:
+                ep._push(msg)
+        with self.lock:
+            self.conn.send_bytes(pack(msg, i))
+
+    def unregister(self) -> None:
+        self._stop.set()
+        try:
+            with self.lock:
+                self.conn.send_bytes(b"stop")
+        except (OSError, EOFError):
+            pass
+        self.proc.join(5)
+        if self.proc.is_alive():
+            self.proc.terminate()
+        for ch in self.channels:
+            SimProcess._by_channel.pop(ch, None)
+
+    @classmethod
+    def lookup(cls, channel: str) -> "SimProcess | None":
+        return cls._by_channel.get(channel)
