@@ -19,7 +19,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/cdr-rt bench --json BENCHMARKS.json
+	$(BIN)/cdr-rt bench
 
 clean:
 	rm -rf $(VENV) build *.egg-info
