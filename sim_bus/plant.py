@@ -226,6 +226,12 @@ class Plant:
         """Set the torque held over the next period (after the actuator model)."""
         self.tau[:] = self.actuate(tau)
 
+    def advance_by(self, dt: float) -> None:
+        """Integrate exactly dt (real time: catch up to 'now', not to the sub-step grid)."""
+        m = max(1, int(math.ceil(dt / self.h - 1e-9)))
+        kernels.rk4_period(self.x, self.tau, self.dist, self.t, dt / m, m, self.p.joint, self.p.link, self.p.model)
+        self.t += dt
+
     def advance_substeps(self, m: int) -> None:
         """Integrate m RK4 sub-steps of h under the held torque, in one kernel call."""
         kernels.rk4_period(self.x, self.tau, self.dist, self.t, self.h, m, self.p.joint, self.p.link, self.p.model)

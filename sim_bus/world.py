@@ -159,19 +159,24 @@ class SimRobot:
                 self.endpoints[channel].remove(endpoint)
 
     # ------------------------------------------------------------ time
-    def step(self, m: int = 1) -> None:
-        """m periods: the twins' torques act on the plant, then the twins see the new state."""
+    def step(self, m: int = 1, dt: float | None = None) -> None:
+        """m periods (or exactly dt seconds): the twins' torques act, then the twins see the state."""
         with self.lock:
             tau = np.array([tw.joint_torque() for tw in self.twins])
             self.plant.apply(tau)
-            if m == 1:
+            if dt is not None:
+                self.plant.advance_by(dt)
+            elif m == 1:
                 self.plant.advance()
             else:
                 self.plant.advance_substeps(m * self.plant.substeps)
             if self.brakes:
                 self._apply_brakes()
-            self.k += m
-            self.t = self.k * self.period
+            if dt is not None:
+                self.t += dt
+            else:
+                self.k += m
+                self.t = self.k * self.period
             self._meas = self.plant.measure()[0].copy()
             qd = self.plant.qd[0]
             for i, tw in enumerate(self.twins):
@@ -191,12 +196,11 @@ class SimRobot:
 
     def advance_to(self, t: float) -> None:
         if self.realtime:
-            # catch up in one kernel call: per-step Python overhead would contend for the GIL
-            m = int((t - self.t) / self.period + 0.5)
-            per = int(round(self.control_period / self.period))
-            while m > 0:          # at most one control period per call: brakes act between calls
-                self.step(min(m, per))
-                m -= per
+            # Catch up exactly to t (not to the sub-step grid: a drive samples its encoder 'now',
+            # and a sample up to a sub-step old but stamped 'now' reads as a 20 % velocity error),
+            # at most one control period per call so that the brakes act between calls.
+            while t - self.t > 1e-6:
+                self.step(dt=min(t - self.t, self.control_period))
             return
         while self.t < t - 0.5 * self.period:
             self.step()
@@ -213,10 +217,11 @@ class SimRobot:
 
     def _run(self) -> None:
         self._t0 = time.monotonic() - self.t
-        per = int(round(self.control_period / self.period))
+        n = 0
         while not self._stop.is_set():
             # wake once per control period; frames in between catch the plant up themselves
-            deadline = self._t0 + (self.k + per) * self.period
+            n += 1
+            deadline = self._t0 + n * self.control_period
             delay = deadline - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
