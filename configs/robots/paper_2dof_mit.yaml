@@ -8,7 +8,6 @@ buses:
     interface: cdr_sim        # the simulated robot; on a robot PC: socketcan / can0
     channel: paper-2dof-mit
     bitrate: 1000000
-    options: {process: true}  # real time: the simulator runs in its own process (not our GIL)
 joints:
   - name: shoulder
     bus: sim0
