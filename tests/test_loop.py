@@ -357,3 +357,25 @@ def test_real_time_settings_are_reported_never_silent():
     names = {r.setting for r in reports}
     assert {"SCHED_FIFO", "cpu_affinity", "gc", "switch_interval"} <= names
     assert all(r.detail for r in reports)        # applied or refused, each with its reason
+
+
+def test_simulator_in_its_own_process_runs_the_loop():
+    import dataclasses
+
+    from cdr_rt.launch import launch
+
+    run = lockstep_run("odrive", **{"loop.clock": "realtime", "controller.type": "pid",
+                                    "controller.gains": {"kp": 50.0, "ki": 0.0, "kd": 2.0, "tau_limit": 50.0},
+                                    "controller.estimation": {}, "safety.feedback_timeout_cycles": 50})
+    b = run.robot.buses["sim0"]
+    run = dataclasses.replace(run, robot=dataclasses.replace(
+        run.robot, buses={"sim0": dataclasses.replace(b, options={"process": True})}))
+    L = launch(run)
+    try:
+        assert type(L.sims[0]).__name__ == "SimProcess"
+        L.loop.run(duration=0.5)
+        assert L.loop.k == 500 and all(d.feedback.frames > 100 for d in L.loop.drivers)
+        assert L.loop.safety.fault is None, L.loop.safety.fault
+    finally:
+        L.loop.stop()
+        L.close()
