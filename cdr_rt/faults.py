@@ -169,8 +169,8 @@ def run_bus_vanish(protocol: str = "cia402", port: int | None = None) -> dict[st
         server.kill()
         server.wait()
         t0 = time.monotonic()
-        while loop.safety.fault is None and time.monotonic() - t0 < 5:
-            time.sleep(0.005)
+        while loop.safe_since_cycle is None and time.monotonic() - t0 < 5:
+            time.sleep(0.005)          # the fault latches in a cycle's read phase, the reaction later in it
         f = loop.safety.fault
         out.update(fault=None if f is None else f.cause, fault_cycle=None if f is None else f.cycle,
                    safe_cycle=loop.safe_since_cycle, cycles_after_kill=None if f is None else f.cycle - k_kill)
