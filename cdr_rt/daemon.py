@@ -217,11 +217,16 @@ def _json_default(o: Any) -> Any:
 
 def request(path: str, msg: dict, timeout: float = 5.0) -> dict:
     """Client side: one request, one reply."""
+    return request_raw(path, json.dumps(msg).encode() + b"\n", timeout)
+
+
+def request_raw(path: str, data: bytes, timeout: float = 5.0) -> dict:
+    """Send bytes as they are (tests send malformed ones), return the first reply line as JSON."""
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     try:
         s.connect(path)
-        s.sendall(json.dumps(msg).encode() + b"\n")
+        s.sendall(data)
         buf = b""
         while b"\n" not in buf:
             chunk = s.recv(65536)

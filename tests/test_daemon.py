@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdr_rt.daemon import request
+from cdr_rt.daemon import request, request_raw
 from cdr_rt.recorder import as_arrays, read_states
 
 from conftest import CONFIGS, ROOT
@@ -105,18 +105,7 @@ def status(sock):
 
 
 def raw(sock_path, data: bytes) -> dict:
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.settimeout(5)
-    s.connect(str(sock_path))
-    s.sendall(data)
-    buf = b""
-    while b"\n" not in buf:
-        chunk = s.recv(65536)
-        if not chunk:
-            break
-        buf += chunk
-    s.close()
-    return json.loads(buf.split(b"\n")[0])
+    return request_raw(str(sock_path), data)
 
 
 def test_daemon_lifecycle(tmp_path):
