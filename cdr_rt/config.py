@@ -502,6 +502,16 @@ def _rel(p: Path) -> str:
         return str(p)
 
 
+def run_to_plain(run: RunConfig) -> dict[str, Any]:
+    """A run as plain, picklable YAML-shaped data (sweep workers, overrides, recordings)."""
+    c = run.controller
+    return {"robot": to_plain(run.robot),
+            "controller": {"type": c.type, "gains": to_plain(c.gains), "estimation": to_plain(c.estimation),
+                           "bumpless_time": c.bumpless_time},
+            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
+            "daemon": to_plain(run.daemon), "faults": to_plain(run.faults)}
+
+
 def to_plain(obj: Any) -> Any:
     """A config dataclass tree as plain YAML-able data (for `cdr-rt check` and recordings)."""
     if dataclasses.is_dataclass(obj):

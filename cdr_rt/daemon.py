@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .config import RunConfig, load_run, load_section, to_plain
+from .config import RunConfig, load_run, load_section, run_to_plain
 from .schema import ConfigError
 
 log = logging.getLogger(__name__)
@@ -379,7 +379,7 @@ class Daemon:
             from .recorder import Recorder
 
             self.recorder = Recorder(self.record_path, self.loop.ring, run.daemon.record_flush,
-                                     config=_plain_run(run)).start()
+                                     config=run_to_plain(run)).start()
         self.server.start()
         old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
         signal.signal(signal.SIGTERM, lambda *a: self.stop_event.set())
@@ -484,9 +484,3 @@ class Daemon:
                                                             "messages": self.recorder.messages,
                                                             "bytes": self.recorder.bytes}}
         Path(self.summary_path).write_text(json.dumps(out, indent=1, default=_json_default))
-
-
-def _plain_run(run: RunConfig) -> dict:
-    return {"robot": to_plain(run.robot), "controller": {"type": run.controller.type,
-                                                         "gains": to_plain(run.controller.gains)},
-            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety)}

@@ -239,16 +239,6 @@ def with_overrides(run: RunConfig, overrides: dict[str, Any]) -> RunConfig:
     Values are re-validated through the same builders as files, so a sweep can never run
     a configuration that `cdr-rt check` would refuse.
     """
-    from .config import load_run_data, to_plain
+    from .config import load_run_data, run_to_plain
 
-    data = {"robot": to_plain(run.robot), "controller": _controller_plain(run.controller),
-            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
-            "daemon": to_plain(run.daemon)}
-    return load_run_data(data, overrides, sources=run.sources)
-
-
-def _controller_plain(c: ControllerConfig) -> dict[str, Any]:
-    from .config import to_plain
-
-    return {"type": c.type, "gains": to_plain(c.gains), "estimation": to_plain(c.estimation),
-            "bumpless_time": c.bumpless_time}
+    return load_run_data(run_to_plain(run), overrides, sources=run.sources)

@@ -20,7 +20,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .config import RunConfig, load_run_data, load_section, to_plain
+from .config import RunConfig, load_run_data, load_section, run_to_plain, to_plain
 from .schema import ConfigError
 
 
@@ -72,11 +72,7 @@ def trial_seeds(seed: int, n: int) -> list[int]:
 
 def plain_run(run: RunConfig) -> dict[str, Any]:
     """A run as plain data: picklable, so it can travel to any worker."""
-    from .study import _controller_plain
-
-    return {"robot": to_plain(run.robot), "controller": _controller_plain(run.controller),
-            "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
-            "daemon": to_plain(run.daemon)}
+    return run_to_plain(run)
 
 
 def _batch_key(run: RunConfig) -> str:
