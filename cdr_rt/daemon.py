@@ -526,7 +526,9 @@ class Daemon:
         if not self.summary_path or self.loop is None:
             return
         loop = self.loop
-        out = {"tracking": loop.tracking(), "loop": loop.stats.summary(), "safety": loop.safety.counters(),
+        lp = {**loop.stats.summary(), "reads_past_next_sync": loop.reader.ahead,
+              "feedback_wait_timeouts": loop.reader.wait_timeouts, "sync": "periodic" if loop.pacer.synced else "loop"}
+        out = {"tracking": loop.tracking(), "loop": lp, "safety": loop.safety.counters(),
                "faults": [f.as_dict() for f in loop.safety.faults_seen], "swaps": self.swap_log,
                "controller": loop.controller_cfg.type, "cycles": loop.k,
                "real_time_settings": [str(r) for r in loop.rt_reports],

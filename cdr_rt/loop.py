@@ -103,6 +103,7 @@ class ControlLoop:
         self.pacer = Pacer(clock, self.T, lc.overrun_policy, self.stats, self.overruns,
                            read_offset=lc.read_offset * self.T)
         self.reader = Reader(buses, drivers, clock, lc.read_wait * self.T)
+        self._sync_align = lc.sync_align
         self.estimate = EstimateStage(run.controller.estimation, self.T, self.n, self.ctrl.p.get("mbar"),
                                       torque_lag=self.feedback_delay)
         self.tau = np.zeros(self.n)              # torque sent last cycle (after safety)
@@ -263,6 +264,10 @@ class ControlLoop:
         # after a SYNC); a reply to last cycle's command (MIT) or a drive timer's frame (ODrive)
         # that is not there now will not be there in a fraction of a period either
         self.reader.read(rec, wait=self.pacer.synced and self.safety.fault is None)   # read
+        if self.pacer.synced and self._sync_align:
+            ahead = self.reader.sync_ahead(rec, self.T)
+            if ahead:
+                self.pacer.realign(rec, ahead)
         safety = self.safety
         safety.check_io(self.buses.values(), self.drivers, rec, self.run_cfg.safety.feedback_timeout_cycles)
         for monitor in self.monitors:        # supervision beyond the drivers' own (cdr_rt.supervision)
@@ -508,6 +513,7 @@ class ControlLoop:
              "fault": None if self.safety.fault is None else self.safety.fault.as_dict(),
              "loop": {**self.stats.summary(), "overruns_detail": self.overruns.summary(),
                       "feedback_waits": self.reader.waited, "feedback_wait_timeouts": self.reader.wait_timeouts,
+                      "reads_past_next_sync": self.reader.ahead, "sample_count_corrections": self.reader.relabelled,
                       "extrapolated": self.estimate.extrapolated, "reseeded": self.estimate.reseeded,
                       "sync": "periodic" if self.pacer.synced else "loop"},
              "safety": self.safety.counters(), "swaps": self.swaps,

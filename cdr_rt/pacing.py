@@ -102,6 +102,19 @@ class Pacer:
         else:
             self.t0 = now - k * self.T
 
+    def realign(self, rec: CycleRecord, ahead: int) -> None:
+        """The read found the samples of a SYNC `ahead` periods after this cycle's (Reader.sync_ahead):
+        this becomes that SYNC's cycle; the periods in between are skipped, and it counts as an
+        overrun (this cycle's own SYNC went by without a command computed from its sample)."""
+        st = self.stats
+        st.overruns += 1
+        st.skipped += ahead
+        rec.missed += ahead
+        rec.k += ahead
+        rec.deadline += ahead * self.T
+        rec.t = rec.k * self.T
+        rec.late = rec.woke - rec.deadline
+
     def wait(self, rec: CycleRecord) -> None:
         T, st = self.T, self.stats
         deadline = self.t0 + rec.k * T

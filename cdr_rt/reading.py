@@ -27,9 +27,70 @@ class Reader:
         self.frames_seen = np.zeros(len(self.drivers), dtype=np.int64)
         self.waited = 0                       # cycles that waited for feedback
         self.wait_timeouts = 0                # cycles whose wait ended without every sample
+        # drive-timed schedules: which SYNC each joint's newest sample belongs to, counted from the
+        # samples' own stamps (their spacing in periods), so it survives lost and late frames
+        n = len(self.drivers)
+        self._sample_k = np.full(n, -1, dtype=np.int64)
+        self._sample_stamp = np.zeros(n)
+        self._votes = np.zeros((n, 5), dtype=np.int64)     # sample index - cycle index, -2..2
+        self._settled = np.zeros(n, dtype=bool)
+        self.ahead = 0                        # cycles whose read found the next SYNC's samples
+        self.relabelled = 0                   # corrections of a joint's count (Reader.sync_ahead)
 
     def reset(self) -> None:
         self.frames_seen[:] = [d.feedback.frames for d in self.drivers]
+        self._sample_k[:] = -1
+        self._votes[:] = 0
+        self._settled[:] = False
+
+    VOTE_WINDOW = 200      # fresh samples per joint that settle (and later re-check) its count
+
+    def sync_ahead(self, rec: CycleRecord, T: float) -> int:
+        """Drive-timed schedules: by how many SYNCs the newest fresh sample is ahead of this cycle.
+
+        A read that ran past the next SYNC (a late wake, a long drain) finds that SYNC's samples as
+        well and keeps the newest. Labelled with this cycle's time, they would put the state one
+        period ahead of the reference, and the next cycle would find nothing fresh (the sample it
+        was due was already taken): a jolt to the sliding variable and a stale cycle, neither of
+        which lockstep timing emulation shows because there a read takes no time. Measured on the
+        wall clock (the default run, 60 s): RMS after 1 s 0.075-0.096 deg with the samples
+        labelled by the cycle that read them, 0.039 deg (the lockstep figure) labelled by their SYNC.
+        The loop makes such a cycle the cycle of its samples instead (Pacer.realign): skipped,
+        like an overrun.
+
+        Each joint's count starts at the cycle of its first fresh sample and moves on by the
+        samples' stamp spacing in periods. The start may be off by one (a late first read takes
+        the next SYNC's sample; a frame still on its way belongs to the SYNC before), so the count
+        is settled by a vote: over VOTE_WINDOW fresh samples, most reads find their own SYNC's
+        sample, and a count whose most common offset from the cycle is not 0 is corrected by it.
+        No realignment before a joint's count is settled; the vote repeats every window."""
+        ahead = 0
+        sk, st, votes, settled = self._sample_k, self._sample_stamp, self._votes, self._settled
+        for i in range(len(self.drivers)):
+            if not rec.fresh[i]:
+                continue
+            if sk[i] < 0:
+                sk[i] = rec.k
+            else:
+                step = int(round((rec.stamp[i] - st[i]) / T))
+                sk[i] += step if step > 0 else 0
+            st[i] = rec.stamp[i]
+            d = int(sk[i] - rec.k)
+            v = votes[i]
+            v[min(max(d, -2), 2) + 2] += 1
+            if v.sum() >= self.VOTE_WINDOW:
+                mode = int(np.argmax(v)) - 2
+                if mode != 0:
+                    sk[i] -= mode
+                    d -= mode
+                    self.relabelled += 1
+                v[:] = 0
+                settled[i] = True
+            if settled[i] and d > ahead:
+                ahead = d
+        if ahead:
+            self.ahead += 1
+        return ahead
 
     def _all_fresh(self) -> bool:
         seen = self.frames_seen

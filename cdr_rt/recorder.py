@@ -228,11 +228,19 @@ def _states_or_fail(path: str | Path) -> tuple[list[dict], list[dict]]:
     return states, events
 
 
+TIMING_COLUMNS = ("wake", "read", "compute", "write", "cycle_time")
+
+
 def as_arrays(states: list[dict]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {"t": np.array([s["t"] for s in states]),
                                   "cycle": np.array([s["cycle"] for s in states])}
     for k in COLUMNS:
         out[k] = np.array([[np.nan if v is None else v for v in s[k]] for s in states], dtype=float)
+    # the cycle's timing [s] (TIMING_COLUMNS; "cycle_time" because "cycle" is the cycle's number)
+    if states and "timing" in states[0]:
+        for k in TIMING_COLUMNS:
+            key = "cycle" if k == "cycle_time" else k
+            out[k] = np.array([s["timing"].get(key, np.nan) for s in states], dtype=float)
     return out
 
 

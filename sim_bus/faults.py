@@ -457,7 +457,7 @@ class DriveWatch:
     arrive) and records each drive's transitions between its safe state (is_safe) and
     producing torque, with the simulated instant, the host-clock instant (time.monotonic:
     comparable across processes on one machine), and the time since the drive last heard a
-    frame from a master. For `window` seconds after each enable it records the largest joint
+    frame that feeds its command timeout (`last_command_rx`). For `window` seconds after each enable it records the largest joint
     step per period and the largest displacement: a jump at bring-up shows there.
     """
 
@@ -494,8 +494,12 @@ class DriveWatch:
 
     def _frame_wrapper(self, i: int, tw, on_frame):
         def watched(msg: can.Message, t: float) -> None:
-            self.last_rx[i] = t
+            # heard: a frame the drive took (its own ids; a bus carries every node's frames, and
+            # another node's command after this one's last is not one this drive heard)
+            before = tw.frames_in
             on_frame(msg, t)
+            if tw.frames_in != before:
+                self.last_rx[i] = t
             self._after(i, tw, t)
         return watched
 
@@ -541,8 +545,13 @@ class DriveWatch:
 
     def _transition(self, i: int, tw, t: float, what: str) -> dict[str, Any]:
         return {"watch": what, "joint": self.names[i], "index": i, "protocol": tw.protocol, "t": t,
-                "monotonic": self.sim.host_time(t), "since_last_rx_s": t - self.last_rx[i],
+                "monotonic": self.sim.host_time(t), "since_last_rx_s": t - self._heard(i, tw),
                 "state": state_text(tw), "q_deg": math.degrees(tw.q)}
+
+    def _heard(self, i: int, tw) -> float:
+        """The instant the drive's own timeout runs from (its last command frame), else its last frame."""
+        t = tw.last_command_rx()
+        return self.last_rx[i] if t is None else t
 
     def _emit(self, ev: dict[str, Any]) -> None:
         self.log.append(ev)

@@ -34,6 +34,11 @@ class TimingModel:
     def feedback_delay(self) -> float:
         return 0.0
 
+    def read_time(self, k: int) -> float:
+        """How long cycle k's read stage takes after its wake [s]: the drives' frames that reach the
+        bus meanwhile are read as well (a read that runs past the next SYNC finds its samples)."""
+        return 0.0
+
     # what it did, for the report
     def summary(self) -> dict:
         return {}
@@ -51,10 +56,12 @@ class RandomTiming(TimingModel):
     feedback_late_s: tuple[float, float] = (0.0, 0.0)
     stall_at: tuple[float, ...] = ()          # extra stalls at these cycles (deterministic scenarios)
     stall_at_s: float = 0.0
+    read_s: tuple[float, float] = (0.0, 0.0)  # the read stage's duration after the wake
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
         self.frng = np.random.default_rng(self.seed + 7919)
+        self.rrng = np.random.default_rng(self.seed + 104729)   # its own stream: the wakes stay as they were
         self.longest = 0.0
         self.late_wakes = 0
         self.stalls = 0
@@ -81,29 +88,44 @@ class RandomTiming(TimingModel):
             return self.frng.uniform(*self.feedback_late_s)
         return 0.0
 
+    def read_time(self, k: int) -> float:
+        lo, hi = self.read_s
+        return lo if hi <= lo else float(self.rrng.uniform(lo, hi))
+
     def summary(self) -> dict:
         return {"kind": "random", "seed": self.seed, "late_wakes": self.late_wakes, "stalls": self.stalls,
                 "longest_late_s": self.longest}
 
 
 class TraceTiming(TimingModel):
-    """Replays recorded per-cycle wake lateness and compute time (cycles past the end wrap)."""
+    """Replays recorded per-cycle wake lateness, read and compute times (cycles past the end wrap)."""
 
-    def __init__(self, wake: Sequence[float] | np.ndarray, compute: Sequence[float] | np.ndarray):
+    def __init__(self, wake: Sequence[float] | np.ndarray, compute: Sequence[float] | np.ndarray,
+                 read: Sequence[float] | np.ndarray | None = None):
         self.wake = np.maximum(np.asarray(wake, dtype=float), 0.0)
         self.compute = np.maximum(np.asarray(compute, dtype=float), 0.0)
+        self.read = np.zeros_like(self.wake) if read is None else np.maximum(np.asarray(read, dtype=float), 0.0)
         if not len(self.wake):
             raise ValueError("a timing trace needs at least one cycle")
+        if not len(self.read) == len(self.compute) == len(self.wake):
+            raise ValueError("a timing trace needs as many read and compute times as wakes")
 
     @classmethod
     def from_recording(cls, path: str | Path) -> TraceTiming:
+        """The recorded wake delays, read stage durations (the read may wait for feedback, and
+        frames arriving meanwhile are read) and compute times (until the commands leave)."""
         states, _ = read_states(path)
         a = as_arrays(states)
-        return cls(a["wake"], a["compute"])
+        if "wake" not in a:
+            raise ValueError(f"{path}: the recording has no per-cycle timing to replay")
+        return cls(a["wake"], a["compute"], a["read"])
 
     def next_cycle(self, k: int) -> tuple[float, float]:
         i = k % len(self.wake)
         return float(self.wake[i]), float(self.compute[i])
+
+    def read_time(self, k: int) -> float:
+        return float(self.read[k % len(self.read)])
 
     def summary(self) -> dict:
         return {"kind": "trace", "cycles": len(self.wake), "longest_late_s": float(self.wake.max())}
@@ -139,7 +161,8 @@ def from_config(cfg: TimingConfig, base_dir: Path | None = None) -> TimingModel 
         return RandomTiming(cfg.seed, cfg.late_fraction, (cfg.late_ms[0] * ms, cfg.late_ms[1] * ms),
                             cfg.stall_fraction, (cfg.stall_ms[0] * ms, cfg.stall_ms[1] * ms),
                             (cfg.compute_ms[0] * ms, cfg.compute_ms[1] * ms), cfg.feedback_late_fraction,
-                            (cfg.feedback_late_ms[0] * ms, cfg.feedback_late_ms[1] * ms))
+                            (cfg.feedback_late_ms[0] * ms, cfg.feedback_late_ms[1] * ms),
+                            read_s=(cfg.read_ms[0] * ms, cfg.read_ms[1] * ms))
     assert cfg.file is not None              # the config check demands one for trace and histogram
     path = Path(cfg.file)
     if base_dir is not None and not path.is_absolute():

@@ -220,12 +220,14 @@ class SimRobot:
                            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                            dlc=msg.dlc, channel=channel)
         if self.realtime:
-            # no lock: the sending thread (the control loop) never waits for the simulator's work;
-            # the world's thread takes the frame at its next instant (woken at once)
+            # no lock, no wake: the sending thread (the control loop) never waits for the simulator's
+            # work, nor competes with it for the interpreter right after sending. The frame keeps the
+            # instant the host stamped; the world handles it at that instant when it next runs (its
+            # next event, or a reader's pump), which is exact because the plant is integrated lazily
+            # (advance_to): the world is never past a frame's stamp unless it was working then.
             t = self.now()
             msg.timestamp = copy.timestamp = self.stamp(t)
             self._inbox.append((t, channel, copy, sender))
-            self._kick.set()
             return
         with self.lock:
             msg.timestamp = copy.timestamp = self.stamp(self.t + self.host_delay)
@@ -347,7 +349,12 @@ class SimRobot:
                 te, _, fn = heapq.heappop(events)
                 self._integrate_to(max(te, self.t))
                 fn(self.t)
-            self._integrate_to(t)
+            if not self.realtime:
+                self._integrate_to(t)
+            # real time: the plant stays at the last event's instant. Nothing samples it between
+            # events (the drives sample at their own instants, which are events), a host frame that
+            # comes later is handled at its own stamp instead of at the world's present, and the
+            # world does one integration per event instead of one per wake and per reader's pump.
 
     def advance_until(self, t_limit: float, done: Callable[[], bool]) -> None:
         """Lockstep: process events in order until done() or world time t_limit (a bus's blocking
@@ -405,7 +412,7 @@ class SimRobot:
                 self.work_s += time.perf_counter() - t_work
                 nxt = min(self.next_event_time(), now + self.period)
             wait = nxt - self.now()
-            if wait > 0 and not self._inbox:
+            if wait > 0:
                 kick.wait(wait)
 
     def stop(self) -> None:
@@ -442,15 +449,20 @@ class LockstepClock:
         return self.robots[0].t if self.robots else self._t
 
     def sleep_until(self, deadline: float) -> float:
-        late = 0.0
+        """Returns the wake instant. With a timing model whose reads take time, the world is then
+        already at the read's end (the frames that arrived meanwhile are there to be read), and the
+        commands leave the compute time after that."""
+        late = read = 0.0
         if self.timing is not None:
             late, compute = self.timing.next_cycle(self.cycle)
+            read = self.timing.read_time(self.cycle)
             for r in self.robots:
                 r.host_delay = compute
         self.cycle += 1
         target = deadline + late
-        if target > self.now():
+        woke = max(target, self.now())
+        if woke + read > self.now():
             for r in self.robots:
-                r.advance_to(target)
-            self._t = target
-        return self.now()
+                r.advance_to(woke + read)
+            self._t = woke + read
+        return woke

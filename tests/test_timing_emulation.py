@@ -124,3 +124,77 @@ def test_timing_config_errors_name_the_key():
         load_run(CONFIGS / "runs" / "default.yaml", {"loop.timing": {"kind": "trace"}})
     assert "loop.timing.file: timing kind 'trace' needs a file" in str(exc.value)
     assert math.isfinite(WALL["stall_fraction"])
+
+
+# Reads that take time, as on this machine's wall clock (wake p50 0.13 ms, read p50 0.23 ms, p99
+# 0.9 ms): a third of the wakes 0.2-0.7 ms late and reads of 0.1-0.4 ms, so a read often runs past
+# the next SYNC. No stalls: this is about the labelling of samples, not about gaps.
+SLOW_READS = {"kind": "random", "seed": 1, "late_fraction": 0.3, "late_ms": [0.2, 0.7], "stall_fraction": 0.0,
+              "read_ms": [0.1, 0.4], "compute_ms": [0.1, 0.2]}
+
+
+def _rms_after_1s(seconds, **over) -> tuple[np.ndarray, object]:
+    L = launch(lockstep_run("cia402", **over))
+    try:
+        L.loop.start()
+        L.loop.run(duration=seconds)
+        assert L.loop.safety.fault is None, L.loop.safety.fault
+        return np.array(L.loop.tracking()["rms_deg_after_1s"]), L.loop.reader
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+def test_a_read_past_the_next_sync_is_that_syncs_cycle(clean_rms):
+    """The real-time issue's doubled RMS, reproduced: a read that runs past the next SYNC takes
+    that SYNC's samples. Labelled with the cycle that read them (loop.sync_align: false, the code
+    before the fix), the state is a period ahead of its reference and the next cycle finds nothing
+    fresh: RMS many times the clean run's. Made the cycle of their SYNC (the default), the same
+    timing costs nothing measurable."""
+    labelled_by_read, _ = _rms_after_1s(5.0, **{"loop.timing": SLOW_READS, "loop.sync_align": False})
+    aligned, reader = _rms_after_1s(5.0, **{"loop.timing": SLOW_READS})
+    assert reader.ahead > 100                           # the emulation did produce such reads
+    assert np.all(labelled_by_read > 4.0 * clean_rms), (labelled_by_read, clean_rms)
+    assert np.all(aligned < 1.2 * clean_rms), (aligned, clean_rms)
+
+
+def test_a_count_that_starts_one_sync_off_is_voted_back(launched):
+    """A first sample from the SYNC before its cycle's (a frame still on its way) would label every
+    later sample one period off; the vote over the first window puts the count right, and no
+    cycle realigns before that."""
+    L = launched("cia402")
+    loop = L.loop
+    loop.start()
+    loop.begin()
+    reader = loop.reader
+    while np.any(reader._sample_k < 0):          # until every joint's count has started
+        loop.cycle()
+    reader._sample_k += 1                # as if the first fresh sample had been the SYNC before's:
+    #                                      every later one would be counted a SYNC ahead of its cycle
+    while loop.k < 3 * reader.VOTE_WINDOW:
+        loop.cycle()
+    assert reader.relabelled == 2        # one correction per joint
+    assert reader.ahead == 0 and loop.stats.skipped == 0
+    assert np.all(reader._sample_k == loop.k - 1)     # the last cycle's samples, counted right
+
+
+def test_a_recorded_runs_timing_replays_with_its_reads(tmp_path):
+    """TraceTiming.from_recording reads a recording's per-cycle wake, read and compute times."""
+    from cdr_rt.recorder import Recorder, as_arrays, read_states   # noqa: PLC0415 - the record extra
+
+    L = launch(lockstep_run("cia402", **{"loop.timing": SLOW_READS}))
+    path = tmp_path / "r.mcap"
+    try:
+        rec = Recorder(path, L.loop.ring, 0.1)
+        L.loop.start()
+        L.loop.run(duration=0.5)
+        rec.drain()
+        rec.close()
+    finally:
+        L.loop.stop()
+        L.close()
+    a = as_arrays(read_states(path)[0])
+    tr = TraceTiming.from_recording(path)
+    assert len(tr.wake) == len(a["t"]) > 400
+    assert np.array_equal(tr.read, np.maximum(a["read"], 0.0)) and np.array_equal(tr.compute, a["compute"])
+    assert tr.read_time(3) == tr.read[3] and tr.next_cycle(3) == (tr.wake[3], tr.compute[3])

@@ -224,6 +224,9 @@ class TimingConfig:
                                        doc="a stall is this long [ms]")
     compute_ms: tuple[float, float] = spec((0.0, 0.0),
                                          doc="time from the wake to the commands leaving [ms]")
+    read_ms: tuple[float, float] = spec((0.0, 0.0),
+                                      doc="how long the read stage takes after the wake [ms]; frames arriving "
+                                          "meanwhile are read")
     feedback_late_fraction: float = spec(0.0, in_range(0, 1, False, False),
                                          doc="fraction of drive frames that reach the host late")
     feedback_late_ms: tuple[float, float] = spec((0.0, 0.0),
@@ -233,7 +236,7 @@ class TimingConfig:
     def check(self, err) -> None:
         if self.kind in ("trace", "histogram") and not self.file:
             err("file", f"timing kind {self.kind!r} needs a file")
-        for key in ("late_ms", "stall_ms", "compute_ms", "feedback_late_ms"):
+        for key in ("late_ms", "stall_ms", "compute_ms", "read_ms", "feedback_late_ms"):
             v = getattr(self, key)
             if len(v) != 2 or not 0 <= v[0] <= v[1]:
                 err(key, f"must be [lo, hi] with 0 <= lo <= hi, got {list(v)}")
@@ -255,6 +258,9 @@ class LoopConfig:
     read_wait: float = spec(0.3, in_range(0, 0.9, lo_open=False, hi_open=False),
                             doc="periodic SYNC: wait up to this fraction of a period past the deadline for fresh "
                                 "feedback")
+    sync_align: bool = spec(True, doc="periodic SYNC: a cycle whose read found the next SYNC's samples becomes "
+                                      "that SYNC's cycle (skipping one), so each sample is paired with the reference "
+                                      "of its own instant; false: labelled by the cycle that read it (for comparison)")
     overrun_policy: Literal["count", "skip", "fault"] = spec("skip", doc="what an overrun does")
     overrun_fault_after: int = spec(10, (lambda v: v >= 1, "must be >= 1"), doc="consecutive overruns before a fault")
     overrun_warn_rate: float = spec(50.0, positive(),

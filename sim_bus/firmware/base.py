@@ -50,6 +50,12 @@ class Twin(ABC):
     def joint_torque(self) -> float:
         return self.units.joint_torque(self.torque_motor)
 
+    def last_command_rx(self) -> float | None:
+        """When the drive last heard a frame that feeds its own command timeout (None: it has none,
+        or heard none yet). A bus carries other frames too (SYNC from another thread, other nodes'
+        commands); the timeout runs from this one."""
+        return None
+
     def motor_angle(self) -> float:
         return self.units.motor_angle(self.q)
 

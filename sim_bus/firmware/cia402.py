@@ -289,6 +289,11 @@ class Cia402Twin(Twin):
             self._set_status(states.next_state(self.state, states.QUICK_STOP))
         self._apply_torque()
 
+    def last_command_rx(self) -> float | None:
+        """The RPDO deadline (0x1400:5) runs from each RPDO's last reception."""
+        seen = [st.last_rx for st in self._rpdo if st.last_rx is not None]
+        return max(seen) if seen else None
+
     # ------------------------------------------------------------ frames
     def on_frame(self, msg: can.Message, t: float) -> None:
         if self.deaf or msg.is_extended_id or msg.is_remote_frame:

@@ -105,6 +105,9 @@ class MitTwin(Twin):
         tau = kp * (p - self.position()) + kd * (v - self.motor_velocity()) + t
         self.torque_motor = max(-self.r.t, min(self.r.t, tau)) if self.motor_mode else 0.0
 
+    def last_command_rx(self) -> float | None:
+        return self._last_cmd_t if self.frames_in else None
+
     def on_period(self, t: float, q: float, qd: float) -> None:
         super().on_period(t, q, qd)
         if self.motor_mode:

@@ -82,6 +82,10 @@ class OdriveTwin(Twin):
         self.state = protocol.AXIS_IDLE
         self.torque_motor = 0.0
 
+    def last_command_rx(self) -> float | None:
+        """The axis watchdog is fed by any frame addressed to the axis."""
+        return self._fed if math.isfinite(self._fed) else None
+
     def on_frame(self, msg: can.Message, t: float) -> None:
         if self.deaf or msg.is_extended_id:
             return
