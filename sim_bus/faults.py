@@ -457,8 +457,8 @@ class DriveWatch:
     arrive) and records each drive's transitions between its safe state (is_safe) and
     producing torque, with the simulated instant, the host-clock instant (time.monotonic:
     comparable across processes on one machine), and the time since the drive last heard a
-    frame that feeds its command timeout (`last_command_rx`). For `window` seconds after each enable it records the largest joint
-    step per period and the largest displacement: a jump at bring-up shows there.
+    frame that feeds its command timeout (`last_command_rx`). For `window` seconds after each
+    enable it records the largest joint step per period and the largest displacement: a jump at bring-up shows there.
     """
 
     def __init__(self, sim, window: float = 1.0):

@@ -12,6 +12,7 @@ import pytest
 
 from cdr_rt.config import load_run
 from cdr_rt.launch import launch
+from cdr_rt.recorder import Recorder, as_arrays, read_states
 from cdr_rt.schema import ConfigError
 from sim_bus.timing import RandomTiming, TraceTiming
 
@@ -180,8 +181,6 @@ def test_a_count_that_starts_one_sync_off_is_voted_back(launched):
 
 def test_a_recorded_runs_timing_replays_with_its_reads(tmp_path):
     """TraceTiming.from_recording reads a recording's per-cycle wake, read and compute times."""
-    from cdr_rt.recorder import Recorder, as_arrays, read_states   # noqa: PLC0415 - the record extra
-
     L = launch(lockstep_run("cia402", **{"loop.timing": SLOW_READS}))
     path = tmp_path / "r.mcap"
     try:
