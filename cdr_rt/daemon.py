@@ -527,7 +527,7 @@ class Daemon:
             return
         loop = self.loop
         lp = {**loop.stats.summary(), "reads_past_next_sync": loop.reader.ahead,
-              "feedback_wait_timeouts": loop.reader.wait_timeouts, "sync": "periodic" if loop.pacer.synced else "loop"}
+              "feedback_wait_timeouts": loop.reader.wait_timeouts, "sync": loop.schedule}
         out = {"tracking": loop.tracking(), "loop": lp, "safety": loop.safety.counters(),
                "faults": [f.as_dict() for f in loop.safety.faults_seen], "swaps": self.swap_log,
                "controller": loop.controller_cfg.type, "cycles": loop.k,

@@ -31,7 +31,7 @@ from .estimate import EstimateStage
 from .interfaces import Clock, Monitor, ReferenceSource, Session
 from .pacing import OverrunMonitor, Pacer
 from .reactions import Reaction, reaction_for
-from .reading import Reader
+from .reading import POLL_S, Reader
 from .record import CycleRecord
 from .safety import INTERNAL_ERROR, Fault, Safety
 from .telemetry import Ring
@@ -104,6 +104,7 @@ class ControlLoop:
                            read_offset=lc.read_offset * self.T)
         self.reader = Reader(buses, drivers, clock, lc.read_wait * self.T)
         self._sync_align = lc.sync_align
+        self._drive_timed_feedback = any(d.feedback_on_drive_timer for d in drivers)
         self.estimate = EstimateStage(run.controller.estimation, self.T, self.n, self.ctrl.p.get("mbar"),
                                       torque_lag=self.feedback_delay)
         self.tau = np.zeros(self.n)              # torque sent last cycle (after safety)
@@ -204,6 +205,40 @@ class ControlLoop:
         if starts:
             self.sync_start = min(starts)
 
+    @property
+    def schedule(self) -> str:
+        """What times the cycle: a periodic SYNC, a drive's own feedback timer, or the loop itself."""
+        if not self.pacer.synced:
+            return "loop"
+        return "periodic" if self.sync_start is not None else "drive timer"
+
+    def _drive_timer_phase(self) -> float | None:
+        """Drives that send their feedback on their own timer (ODrive's encoder estimates): the
+        host-clock instant a frame of theirs arrived, watched for up to three periods. The schedule
+        is anchored read_offset after that phase, as after a SYNC: each read then finds the newest
+        sample a fixed fraction of a period old. Unanchored (a host-timed schedule at an arbitrary
+        phase), the deadline can sit on the drive's timer, and the wake's jitter decides from cycle
+        to cycle whether this period's sample or the last one's is read: measured in real time on
+        the ODrive robot, RMS after 1 s 0.67-0.95 deg (0.037 in lockstep).
+        The drive's crystal is not the host's: its phase drifts (tens of ppm on real drives), which
+        the bounded read wait and the SYNC-count realignment absorb, but nothing re-anchors it yet."""
+        timed = [(io, [d for d in self.drivers if d.feedback_on_drive_timer and d in io.drivers])
+                 for io in self.buses.values()]
+        timed = [(io, ds) for io, ds in timed if ds]
+        if not timed:
+            return None
+        io, ds = timed[0]
+        d = ds[0]
+        seen = d.feedback.frames
+        clock = self.clock
+        until = clock.now() + 3 * self.T
+        while clock.now() < until:
+            io.receive(POLL_S, clock.now())
+            if d.feedback.frames != seen:
+                return clock.now()
+        log.warning("no feedback frame from %s within 3 periods: the schedule is not anchored to its timer", d.joint)
+        return None
+
     def begin(self, now: float | None = None) -> None:
         """Anchor the schedule and start the controller from the measured state (bumpless)."""
         now = self.clock.now() if now is None else now
@@ -215,7 +250,11 @@ class ControlLoop:
         rec.q_raw[:], rec.stamp[:], rec.stale[:] = q, stamps, 0
         self.estimate.reset(q, stamps)
         self.reader.reset()
-        self.pacer.anchor(now, self.sync_start)
+        start = self.sync_start
+        if start is None and self._drive_timed_feedback:
+            start = self._drive_timer_phase()
+            now = self.clock.now()
+        self.pacer.anchor(now, start)
         rec.k = 0
         self.traj.reset()
         rec.ref = self.safety.clamp_reference(self.traj.sample(0.0))
@@ -260,10 +299,11 @@ class ControlLoop:
         rec = self.rec
         self.pacer.wait(rec)                                       # wait
         t_read = time.perf_counter()
-        # wait for feedback only where it is due right after the deadline (drive-timed: read_offset
-        # after a SYNC); a reply to last cycle's command (MIT) or a drive timer's frame (ODrive)
-        # that is not there now will not be there in a fraction of a period either
-        self.reader.read(rec, wait=self.pacer.synced and self.safety.fault is None)   # read
+        # wait (bounded) for feedback where it may be just about due: read_offset after a SYNC, or a
+        # drive's own timer (ODrive) whose phase may sit at the deadline, where without a wait every
+        # other cycle would find nothing fresh and the next one two samples. A reply to last
+        # cycle's command (MIT) that is not there now will not be there in a fraction of a period.
+        self.reader.read(rec, wait=(self.pacer.synced or self._drive_timed_feedback) and self.safety.fault is None)
         if self.pacer.synced and self._sync_align:
             ahead = self.reader.sync_ahead(rec, self.T)
             if ahead:
@@ -515,7 +555,7 @@ class ControlLoop:
                       "feedback_waits": self.reader.waited, "feedback_wait_timeouts": self.reader.wait_timeouts,
                       "reads_past_next_sync": self.reader.ahead, "sample_count_corrections": self.reader.relabelled,
                       "extrapolated": self.estimate.extrapolated, "reseeded": self.estimate.reseeded,
-                      "sync": "periodic" if self.pacer.synced else "loop"},
+                      "sync": self.schedule},
              "safety": self.safety.counters(), "swaps": self.swaps,
              "monitors": {type(m).__name__: m.status() for m in self.monitors},
              "buses": {name: {"received": io.received, "unowned": io.unowned, "rejected": io.rejected,

@@ -155,6 +155,10 @@ class Driver(ABC):
     feedback_delay: ClassVar[int] = 0
     # Does the bus need a SYNC frame per cycle for this drive to apply its command and reply?
     needs_sync: ClassVar[bool] = False
+    # Is the feedback sent on the drive's own timer (not in answer to the host)? Its frames then
+    # come at a phase of the drive's choosing, which may sit at the loop's deadline: the read
+    # waits (bounded, loop.read_wait) for a sample that is not there yet.
+    feedback_on_drive_timer: ClassVar[bool] = False
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         self.joint = joint

@@ -166,6 +166,7 @@ def decode_version(data: bytes) -> tuple[tuple[int, int, int], tuple[int, int, i
 
 class OdriveDriver(Driver):
     protocol = "odrive"
+    feedback_on_drive_timer = True   # Get_Encoder_Estimates on the axis's encoder_msg_rate_ms timer
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         super().__init__(joint, cfg, period)

@@ -134,27 +134,15 @@ SLOW_READS = {"kind": "random", "seed": 1, "late_fraction": 0.3, "late_ms": [0.2
               "read_ms": [0.1, 0.4], "compute_ms": [0.1, 0.2]}
 
 
-def _rms_after_1s(seconds, **over) -> tuple[np.ndarray, object]:
-    L = launch(lockstep_run("cia402", **over))
-    try:
-        L.loop.start()
-        L.loop.run(duration=seconds)
-        assert L.loop.safety.fault is None, L.loop.safety.fault
-        return np.array(L.loop.tracking()["rms_deg_after_1s"]), L.loop.reader
-    finally:
-        L.loop.stop()
-        L.close()
-
-
 def test_a_read_past_the_next_sync_is_that_syncs_cycle(clean_rms):
     """The real-time issue's doubled RMS, reproduced: a read that runs past the next SYNC takes
     that SYNC's samples. Labelled with the cycle that read them (loop.sync_align: false, the code
     before the fix), the state is a period ahead of its reference and the next cycle finds nothing
     fresh: RMS many times the clean run's. Made the cycle of their SYNC (the default), the same
     timing costs nothing measurable."""
-    labelled_by_read, _ = _rms_after_1s(5.0, **{"loop.timing": SLOW_READS, "loop.sync_align": False})
-    aligned, reader = _rms_after_1s(5.0, **{"loop.timing": SLOW_READS})
-    assert reader.ahead > 100                           # the emulation did produce such reads
+    labelled_by_read, _ = _rms_after_1s_on("cia402", 5.0, **{"loop.timing": SLOW_READS, "loop.sync_align": False})
+    aligned, loop = _rms_after_1s_on("cia402", 5.0, **{"loop.timing": SLOW_READS})
+    assert loop.reader.ahead > 100                           # the emulation did produce such reads
     assert np.all(labelled_by_read > 4.0 * clean_rms), (labelled_by_read, clean_rms)
     assert np.all(aligned < 1.2 * clean_rms), (aligned, clean_rms)
 
@@ -197,3 +185,37 @@ def test_a_recorded_runs_timing_replays_with_its_reads(tmp_path):
     assert len(tr.wake) == len(a["t"]) > 400
     assert np.array_equal(tr.read, np.maximum(a["read"], 0.0)) and np.array_equal(tr.compute, a["compute"])
     assert tr.read_time(3) == tr.read[3] and tr.next_cycle(3) == (tr.wake[3], tr.compute[3])
+
+
+# ODrive's estimates come on the drive's timer; here half the wakes are up to 0.1 ms late and every
+# estimate reaches the host up to 0.1 ms after it leaves: a deadline on the drive's timer straddles.
+STRADDLE = {"kind": "random", "seed": 0, "late_fraction": 0.5, "late_ms": [0.0, 0.1], "stall_fraction": 0.0,
+            "feedback_late_fraction": 1.0, "feedback_late_ms": [0.0, 0.1]}
+
+
+def test_a_drive_timers_feedback_anchors_the_schedule_after_it():
+    """The ODrive robot's real-time RMS of 0.67-0.95 deg (0.037 in lockstep), reproduced: with the
+    deadline on the drive's timer (read_offset 0, no wait) the wake's jitter decides from cycle to
+    cycle whether this period's estimate is read or the last one's, and about half the cycles are
+    extrapolated. Anchored read_offset after the timer's phase (the default), every cycle reads
+    its own estimate and the RMS is the clean run's."""
+    on_timer, _ = _rms_after_1s_on("odrive", 5.0, **{"loop.timing": STRADDLE, "loop.read_offset": 0.0,
+                                                     "loop.read_wait": 0.0})
+    anchored, loop = _rms_after_1s_on("odrive", 5.0, **{"loop.timing": STRADDLE})
+    clean, _ = _rms_after_1s_on("odrive", 5.0)
+    assert loop.schedule == "drive timer"
+    assert loop.estimate.extrapolated < 10
+    assert np.all(on_timer > 5.0 * clean), (on_timer, clean)
+    assert np.all(anchored < 1.2 * clean), (anchored, clean)
+
+
+def _rms_after_1s_on(protocol, seconds, **over):
+    L = launch(lockstep_run(protocol, **over))
+    try:
+        L.loop.start()
+        L.loop.run(duration=seconds)
+        assert L.loop.safety.fault is None, L.loop.safety.fault
+        return np.array(L.loop.tracking()["rms_deg_after_1s"]), L.loop
+    finally:
+        L.loop.stop()
+        L.close()
