@@ -37,6 +37,37 @@ from .telemetry import TelemetryDrain
 log = logging.getLogger(__name__)
 
 
+SOCKETCAND_LOGGER = "can.interfaces.socketcand.socketcand"
+
+
+class RoutineSocketcandReads(logging.Filter):
+    """python-can's socketcand client logs a WARNING whenever a TCP read ends inside a frame's text
+    ("Got incomplete message => waiting for more data") and then reads the rest: that is TCP
+    framing, not a fault, and at 1 kHz it buried every other line of a run's log. Such records
+    pass only when DEBUG is on; they are counted either way."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.getMessage().startswith("Got incomplete message"):
+            self.count += 1
+            return logging.getLogger().isEnabledFor(logging.DEBUG)
+        return True
+
+
+def quiet_routine_reads() -> RoutineSocketcandReads:
+    """Install (once) the filter on python-can's socketcand logger; returns it."""
+    lg = logging.getLogger(SOCKETCAND_LOGGER)
+    for f in lg.filters:
+        if isinstance(f, RoutineSocketcandReads):
+            return f
+    f = RoutineSocketcandReads()
+    lg.addFilter(f)
+    return f
+
+
 def queue_logging(level: str = "WARNING"):
     """Log records go through a queue to a writer thread: the control thread never blocks on a
     full pipe, a slow terminal or journald backpressure because it logged an overrun."""
@@ -48,6 +79,7 @@ def queue_logging(level: str = "WARNING"):
     root = logging.getLogger()
     root.handlers[:] = [logging.handlers.QueueHandler(q)]
     root.setLevel(level)
+    quiet_routine_reads()
     listener.start()
     return listener
 

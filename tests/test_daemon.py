@@ -2,6 +2,7 @@
 
 import configparser
 import json
+import logging
 import os
 import re
 import signal
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdr_rt.daemon import Daemon, request, request_raw
+from cdr_rt.daemon import SOCKETCAND_LOGGER, Daemon, quiet_routine_reads, request, request_raw
 from cdr_rt.recorder import as_arrays, read_states
 
 from helpers import CONFIGS, ROOT
@@ -265,3 +266,30 @@ def test_status_line_has_the_named_fields(launched):
     line = d._line()
     for field in ("t=", "rms=", "max=", "k3hat=", "p99=", "overruns=", "running"):
         assert field in line, line
+
+
+def test_socketcands_routine_partial_reads_stay_out_of_the_log(caplog):
+    """python-can's socketcand client warns on every TCP read that ends inside a frame; the filter
+    keeps those at DEBUG (counted) and lets its other warnings through."""
+    f = quiet_routine_reads()
+    assert quiet_routine_reads() is f                    # installed once
+    lg = logging.getLogger(SOCKETCAND_LOGGER)
+    before = f.count
+    root = logging.getLogger()
+    old = root.level
+    try:
+        root.setLevel(logging.WARNING)
+        with caplog.at_level(logging.WARNING):
+            lg.warning("Got incomplete message => waiting for more data")
+            lg.warning("Invalid Frame: < frame 1 >")
+        texts = [r.getMessage() for r in caplog.records]
+        assert "Invalid Frame: < frame 1 >" in texts
+        assert not any(t.startswith("Got incomplete") for t in texts)
+        assert f.count == before + 1
+        caplog.clear()
+        root.setLevel(logging.DEBUG)
+        with caplog.at_level(logging.DEBUG):
+            lg.warning("Got incomplete message => waiting for more data")
+        assert any(r.getMessage().startswith("Got incomplete") for r in caplog.records)
+    finally:
+        root.setLevel(old)
