@@ -171,13 +171,9 @@ class Safety:
             self.trip(GAIN_BOUNDS, None, f"{ctrl.name}.{name} = {getattr(ctrl, name)} outside its configured "
                       f"bounds", cycle, t, gain=getattr(ctrl, name))
             return
-        internals = ctrl.internals
-        total = 0.0
-        for v in internals.values():           # NaN and inf survive a sum: one test for all
-            total += float(np.sum(v))
-        if math.isfinite(total):
+        if ctrl.internals_finite():
             return
-        for k, v in internals.items():
+        for k, v in ctrl.internals.items():
             if not np.isfinite(v).all():
                 self.trip(NONFINITE_INTERNAL, None, f"{ctrl.name} internal {k} = {v}", cycle, t, value=v)
                 return

@@ -139,6 +139,13 @@ class Controller:
         """Read-only view of the last update's internals (s, sPID, k3hat, Nhat, ...)."""
         return MappingProxyType(self._internals)
 
+    def internals_finite(self) -> bool:
+        """Is every internal finite? (NaN and inf survive a sum: one test for all.)"""
+        total = 0.0
+        for v in self._internals.values():
+            total += float(np.sum(v))
+        return math.isfinite(total)
+
     def gains_out_of_bounds(self) -> list[str]:
         """Names of adaptive gains outside their configured bounds (the safety stage faults on these)."""
         bad = []

@@ -370,7 +370,15 @@ class LeanController:
         hold = m.hold
         if type(hold) is bool:
             hold = np.full(self._n, hold)
-        np.stack((m.q, m.qd, m.qdd, m.tau_last, hold, r.q, r.dq, r.ddq), axis=1, out=inp, casting="unsafe")
+        # column by column: np.stack's generality cost more than the control law (lockstep profile)
+        inp[:, 0] = m.q
+        inp[:, 1] = m.qd
+        inp[:, 2] = m.qdd
+        inp[:, 3] = m.tau_last
+        inp[:, 4] = hold
+        inp[:, 5] = r.q
+        inp[:, 6] = r.dq
+        inp[:, 7] = r.ddq
         if self._c.tde is not None and np.any(m.hold):
             self._c.tde.held += 1
         self._kernel(self._p, self._st, inp, self._out, self._T)
@@ -379,6 +387,10 @@ class LeanController:
     @property
     def internals(self):
         return self._internals
+
+    def internals_finite(self) -> bool:
+        """Every internal is a column of one output array: one sum tests them all (and the torque)."""
+        return math.isfinite(float(self._out.sum()))
 
     def gains_out_of_bounds(self) -> list[str]:
         bad = []
