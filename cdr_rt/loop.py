@@ -105,6 +105,7 @@ class ControlLoop:
         self.reader = Reader(buses, drivers, clock, lc.read_wait * self.T)
         self._sync_align = lc.sync_align
         self._drive_timed_feedback = any(d.feedback_on_drive_timer for d in drivers)
+        self._telemetry_names: tuple = (None, None, None, None)
         self.estimate = EstimateStage(run.controller.estimation, self.T, self.n, self.ctrl.p.get("mbar"),
                                       torque_lag=self.feedback_delay)
         self.tau = np.zeros(self.n)              # torque sent last cycle (after safety)
@@ -502,18 +503,23 @@ class ControlLoop:
     def _telemetry(self, rec: CycleRecord, e: np.ndarray) -> None:
         n = self.n
         row = self.ring.row()
-        internals = self.ctrl.internals
         c = self.ctrl
+        if self._telemetry_names[0] is not c:      # the controller's declared internals, once per controller
+            self._telemetry_names = (c, c.sliding_variable, c.adaptive_gain, c.tde_estimate)
+        _, s_name, g_name, n_name = self._telemetry_names
+        internals = c.internals
         nan = self._nan
         np.concatenate((rec.q, rec.qd, rec.ref.q, e, rec.tau_cmd, rec.tau,
-                        internals.get(c.sliding_variable, nan) if c.sliding_variable else nan,
-                        internals.get(c.adaptive_gain, nan) if c.adaptive_gain else nan,
-                        internals.get(c.tde_estimate, nan) if c.tde_estimate else nan), out=row[2:2 + 9 * n])
+                        internals.get(s_name, nan) if s_name else nan,
+                        internals.get(g_name, nan) if g_name else nan,
+                        internals.get(n_name, nan) if n_name else nan), out=row[2:2 + 9 * n])
         b = 2 + 9 * n
         row[0], row[1] = rec.t, rec.k
+        unowned = 0
+        for io in self.ios:
+            unowned += io.unowned
         row[b:b + 8] = (rec.wake_delay, rec.read_s, rec.compute_s, rec.write_s, rec.cycle_s,
-                        0.0 if self.safety.fault is None else 1.0, float(self.safety.clamped.sum()),
-                        float(sum(io.unowned for io in self.ios)))
+                        0.0 if self.safety.fault is None else 1.0, float(self.safety.clamped_total), float(unowned))
         self.ring.commit()
 
     # ------------------------------------------------------------------ running

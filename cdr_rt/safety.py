@@ -60,6 +60,7 @@ class Safety:
         self.names = [j.name for j in joints]
         lim = [j.limits for j in joints]
         self.tau_max = np.array([l.torque for l in lim])
+        self._neg_tau_max = -self.tau_max
         self.tau_fault = self.tau_max * cfg.torque_fault_ratio
         rate = [l.torque_rate if l.torque_rate is not None else math.inf for l in lim]
         self.dtau_max = np.array(rate) * period
@@ -74,6 +75,7 @@ class Safety:
         self.period = period
         self.fault: Fault | None = None
         self.clamped = np.zeros(len(joints), dtype=np.int64)       # cycles a joint's torque was clamped
+        self.clamped_total = 0                                       # their sum (the telemetry row's)
         self.rate_limited = np.zeros(len(joints), dtype=np.int64)
         self.ref_clamped = np.zeros(len(joints), dtype=np.int64)
         self.last_tau = np.zeros(len(joints))
@@ -180,6 +182,13 @@ class Safety:
 
     def limit_torque(self, tau: np.ndarray, cycle: int, t: float) -> np.ndarray:
         """Clamp and rate-limit; non-finite or far out-of-range torque is a fault (and becomes 0)."""
+        if (np.abs(tau) <= self.tau_fault).all():      # finite and in range: the common case, one test
+            out = np.minimum(np.maximum(tau, self._neg_tau_max), self.tau_max)
+            clamped = out != tau
+            if clamped.any():
+                self.clamped += clamped
+                self.clamped_total += int(clamped.sum())
+            return self._rate_limit(out)
         if not np.isfinite(tau).all():
             j = int(np.argmin(np.isfinite(tau)))
             self.trip(NONFINITE_TORQUE, j, f"controller torque is {tau[j]}", cycle, t, tau=tau)
@@ -190,10 +199,9 @@ class Safety:
             self.trip(TORQUE_RANGE, j, f"controller torque {tau[j]:.1f} N m beyond {self.tau_fault[j]:.1f} N m "
                       f"({self.cfg.torque_fault_ratio:g} x the limit)", cycle, t, tau=tau)
             return np.zeros_like(self.last_tau)
-        out = np.clip(tau, -self.tau_max, self.tau_max)
-        clamped = out != tau
-        if clamped.any():
-            self.clamped += clamped
+        raise AssertionError("unreachable: torque neither in range, nor out of it, nor non-finite")
+
+    def _rate_limit(self, out: np.ndarray) -> np.ndarray:
         if self._rate_limits:
             lo, hi = self.last_tau - self.dtau_max, self.last_tau + self.dtau_max
             limited = np.minimum(np.maximum(out, lo), hi)
