@@ -29,19 +29,21 @@ class Reader:
         self.wait_timeouts = 0                # cycles whose wait ended without every sample
         # drive-timed schedules: which SYNC each joint's newest sample belongs to, counted from the
         # samples' own stamps (their spacing in periods), so it survives lost and late frames
+        # plain lists: per-element access to numpy arrays costs more than this bookkeeping
         n = len(self.drivers)
-        self._sample_k = np.full(n, -1, dtype=np.int64)
-        self._sample_stamp = np.zeros(n)
-        self._votes = np.zeros((n, 5), dtype=np.int64)     # sample index - cycle index, -2..2
-        self._settled = np.zeros(n, dtype=bool)
+        self._sample_k: list[int] = [-1] * n
+        self._sample_stamp: list[float] = [0.0] * n
+        self._votes: list[list[int]] = [[0] * 5 for _ in range(n)]    # sample index - cycle index, -2..2
+        self._settled: list[bool] = [False] * n
         self.ahead = 0                        # cycles whose read found the next SYNC's samples
         self.relabelled = 0                   # corrections of a joint's count (Reader.sync_ahead)
 
     def reset(self) -> None:
         self.frames_seen[:] = [d.feedback.frames for d in self.drivers]
-        self._sample_k[:] = -1
-        self._votes[:] = 0
-        self._settled[:] = False
+        n = len(self.drivers)
+        self._sample_k[:] = [-1] * n
+        self._votes[:] = [[0] * 5 for _ in range(n)]
+        self._settled[:] = [False] * n
 
     VOTE_WINDOW = 200      # fresh samples per joint that settle (and later re-check) its count
 
@@ -66,27 +68,30 @@ class Reader:
         No realignment before a joint's count is settled; the vote repeats every window."""
         ahead = 0
         sk, st, votes, settled = self._sample_k, self._sample_stamp, self._votes, self._settled
-        for i in range(len(self.drivers)):
-            if not rec.fresh[i]:
+        k = rec.k
+        stamps = rec.stamp.tolist()
+        for i, fresh in enumerate(rec.fresh.tolist()):
+            if not fresh:
                 continue
             if sk[i] < 0:
-                sk[i] = rec.k
+                sk[i] = k
             else:
-                step = int(round((rec.stamp[i] - st[i]) / T))
-                sk[i] += step if step > 0 else 0
-            st[i] = rec.stamp[i]
-            d = int(sk[i] - rec.k)
+                step = round((stamps[i] - st[i]) / T)
+                if step > 0:
+                    sk[i] += step
+            st[i] = stamps[i]
+            d = sk[i] - k
             v = votes[i]
             v[min(max(d, -2), 2) + 2] += 1
-            if v.sum() >= self.VOTE_WINDOW:
-                mode = int(np.argmax(v)) - 2
+            if sum(v) >= self.VOTE_WINDOW:
+                mode = v.index(max(v)) - 2
                 if mode != 0:
                     sk[i] -= mode
                     d -= mode
                     self.relabelled += 1
-                v[:] = 0
+                v[:] = [0] * 5
                 settled[i] = True
-            if settled[i] and d > ahead:
+            if d > ahead and settled[i]:
                 ahead = d
         if ahead:
             self.ahead += 1
