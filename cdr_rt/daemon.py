@@ -559,6 +559,7 @@ class Daemon:
             return
         loop = self.loop
         lp = {**loop.stats.summary(), "reads_past_next_sync": loop.reader.ahead,
+              "sample_count_corrections": loop.reader.relabelled,
               "feedback_wait_timeouts": loop.reader.wait_timeouts, "sync": loop.schedule}
         out = {"tracking": loop.tracking(), "loop": lp, "safety": loop.safety.counters(),
                "faults": [f.as_dict() for f in loop.safety.faults_seen], "swaps": self.swap_log,
