@@ -214,8 +214,7 @@ def test_a_literal_choice_is_not_matched_by_a_bool(tmp_path):
 def test_overrides_that_lead_nowhere_are_clear_errors(key, phrase):
     with pytest.raises(ConfigError) as exc:
         load_run(CONFIGS / "runs" / "default.yaml", {key: 1})
-    assert phrase in str(exc.value).replace("controller.gains.kp is a value (80.0)",
-                                            "controller.gains.kp is a value (80.0)")
+    assert phrase in str(exc.value)
 
 
 def test_a_hardware_robot_with_any_number_of_joints_needs_no_plant(tmp_path):
