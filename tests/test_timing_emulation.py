@@ -158,8 +158,9 @@ def test_a_count_that_starts_one_sync_off_is_voted_back(launched):
     reader = loop.reader
     while min(reader._sample_k) < 0:             # until every joint's count has started
         loop.cycle()
-    reader._sample_k[:] = [k + 1 for k in reader._sample_k]                # as if the first fresh sample had been the SYNC before's:
-    #                                      every later one would be counted a SYNC ahead of its cycle
+    # as if the first fresh sample had been the SYNC before's: every later one would be counted a
+    # SYNC ahead of its cycle
+    reader._sample_k[:] = [k + 1 for k in reader._sample_k]
     while loop.k < 3 * reader.VOTE_WINDOW:
         loop.cycle()
     assert reader.relabelled == 2        # one correction per joint
