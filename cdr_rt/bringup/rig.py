@@ -169,6 +169,9 @@ class Excited:
     def gains_out_of_bounds(self) -> list[str]:
         return self.inner.gains_out_of_bounds()
 
+    def internals_finite(self) -> bool:
+        return self.inner.internals_finite()
+
     def reset(self, meas, ref, tau0=None) -> None:
         self.inner.reset(meas, ref, tau0)
 
