@@ -223,13 +223,10 @@ class ControlLoop:
         the ODrive robot, RMS after 1 s 0.67-0.95 deg (0.037 in lockstep).
         The drive's crystal is not the host's: its phase drifts (tens of ppm on real drives), which
         the bounded read wait and the SYNC-count realignment absorb, but nothing re-anchors it yet."""
-        timed = [(io, [d for d in self.drivers if d.feedback_on_drive_timer and d in io.drivers])
-                 for io in self.buses.values()]
-        timed = [(io, ds) for io, ds in timed if ds]
-        if not timed:
+        found = next(((io, d) for io in self.buses.values() for d in io.drivers if d.feedback_on_drive_timer), None)
+        if found is None:
             return None
-        io, ds = timed[0]
-        d = ds[0]
+        io, d = found
         seen = d.feedback.frames
         clock = self.clock
         until = clock.now() + 3 * self.T

@@ -193,13 +193,10 @@ class Safety:
             j = int(np.argmin(np.isfinite(tau)))
             self.trip(NONFINITE_TORQUE, j, f"controller torque is {tau[j]}", cycle, t, tau=tau)
             return np.zeros_like(self.last_tau)
-        over = np.abs(tau) > self.tau_fault
-        if over.any():
-            j = int(np.argmax(over))
-            self.trip(TORQUE_RANGE, j, f"controller torque {tau[j]:.1f} N m beyond {self.tau_fault[j]:.1f} N m "
-                      f"({self.cfg.torque_fault_ratio:g} x the limit)", cycle, t, tau=tau)
-            return np.zeros_like(self.last_tau)
-        raise AssertionError("unreachable: torque neither in range, nor out of it, nor non-finite")
+        j = int(np.argmax(np.abs(tau) > self.tau_fault))      # finite, so out of range
+        self.trip(TORQUE_RANGE, j, f"controller torque {tau[j]:.1f} N m beyond {self.tau_fault[j]:.1f} N m "
+                  f"({self.cfg.torque_fault_ratio:g} x the limit)", cycle, t, tau=tau)
+        return np.zeros_like(self.last_tau)
 
     def _rate_limit(self, out: np.ndarray) -> np.ndarray:
         if self._rate_limits:
