@@ -22,8 +22,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
 	$(BIN)/mypy
 
+# Two passes: the lockstep tests (simulated time: deterministic whatever else runs) on every core
+# (pytest-xdist), then the wall-clock tests (marker `realtime`) alone, so that no test of timing
+# shares the machine with another test.
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not realtime" -n auto
+	$(BIN)/python -m pytest -q -m realtime
 
 # The wide random search of the property-based tests (fresh examples, 20x as many); a failure it
 # finds is fixed and added to the test as an @example, so `make test` replays it from then on.

@@ -19,6 +19,7 @@ import can
 from drivers import make_driver
 from drivers.bus_io import BusIO
 from drivers.busload import check_bus_load
+from drivers.cyclic import socketcand_cyclic
 from drivers.session import Session
 from sim_bus.faults import from_config
 from sim_bus.proc import SimProcess
@@ -120,7 +121,12 @@ def launch(run: RunConfig) -> Launched:
             b = run.robot.buses[name]
             return lambda: can.Bus(interface=b.interface, channel=b.channel, **bus_kwargs(b))
 
-        ios = {name: BusIO(name, bus, [d for d, j in zip(drivers, run.robot.joints) if j.bus == name], opener(name))
+        def periodic(name: str):
+            b = run.robot.buses[name]      # socketcand: the SYNC from the server's broadcast manager
+            return socketcand_cyclic(b.options, b.channel) if b.interface == "socketcand" else None
+
+        ios = {name: BusIO(name, bus, [d for d, j in zip(drivers, run.robot.joints) if j.bus == name], opener(name),
+                           periodic(name))
                for name, bus in buses.items()}
         if lockstep:
             robots = {id(r): r for r in (lookup(run.robot.buses[n].channel) for n in buses)}.values()

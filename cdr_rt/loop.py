@@ -128,6 +128,7 @@ class ControlLoop:
         self.longest_wake_error: tuple[float, float, float] | None = None
         self._after_stall: tuple[float, float, int] | None = None
         self.sync_start: float | None = None
+        self._remote_sync: list = []             # buses whose SYNC producer runs on a clock of its own
         self._bus_joints = [(io, [(self.drivers.index(d), d) for d in io.drivers]) for io in buses.values()]
         self._pending_reference: ReferenceSource | None = None
         self._nan = np.full(self.n, np.nan)
@@ -197,45 +198,66 @@ class ControlLoop:
 
     def _start_sync(self) -> None:
         """The SYNC producer (loop.sync: periodic), independent of this thread; its first SYNC
-        anchors the schedule. loop.sync: loop sends one SYNC per cycle after the commands."""
+        anchors the schedule. Where it runs on a clock of its own (socketcand's broadcast manager
+        in the server), the drives' feedback does. loop.sync: loop sends one SYNC per cycle after
+        the commands."""
         if self.run_cfg.loop.sync != "periodic":
             return
         now = self.clock.now()
-        starts = [io.start_sync(self.T, now) for io in self.buses.values() if io.sync_task is None]
-        starts = [s for s in starts if s is not None]
+        started = [io for io in self.buses.values() if io.sync_task is None]
+        starts = [s for s in (io.start_sync(self.T, now) for io in started) if s is not None]
         if starts:
             self.sync_start = min(starts)
+        self._remote_sync = [io for io in self.buses.values() if io.sync_task is not None and not io.sync_phase_known]
 
     @property
     def schedule(self) -> str:
         """What times the cycle: a periodic SYNC, a drive's own feedback timer, or the loop itself."""
         if not self.pacer.synced:
             return "loop"
-        return "periodic" if self.sync_start is not None else "drive timer"
+        return "periodic" if self.sync_start is not None or self._remote_sync else "drive timer"
 
-    def _drive_timer_phase(self) -> float | None:
-        """Drives that send their feedback on their own timer (ODrive's encoder estimates): the
-        host-clock instant a frame of theirs arrived, watched for up to three periods. The schedule
-        is anchored read_offset after that phase, as after a SYNC: each read then finds the newest
+    PHASE_PERIODS = 8      # feedback arrivals watched for the phase of a drive's (or a server's) timer
+
+    def _feedback_phase(self) -> float | None:
+        """Feedback on a timer the loop neither runs nor knows (ODrive's encoder estimates on the
+        drive's own timer; CiA 402 TPDOs after a SYNC produced by a socketcand server): the
+        host-clock phase of its frames' arrival, the earliest over PHASE_PERIODS periods (a frame
+        delayed in transit or a late poll only ever makes an arrival later). The schedule is
+        anchored read_offset after that phase, as after a SYNC: each read then finds the newest
         sample a fixed fraction of a period old. Unanchored (a host-timed schedule at an arbitrary
         phase), the deadline can sit on the drive's timer, and the wake's jitter decides from cycle
         to cycle whether this period's sample or the last one's is read: measured in real time on
         the ODrive robot, RMS after 1 s 0.67-0.95 deg (0.037 in lockstep).
         The drive's crystal is not the host's: its phase drifts (tens of ppm on real drives), which
         the bounded read wait and the SYNC-count realignment absorb, but nothing re-anchors it yet."""
-        found = next(((io, d) for io in self.buses.values() for d in io.drivers if d.feedback_on_drive_timer), None)
+        remote = {id(io) for io in self._remote_sync}
+        found = next(((io, d) for io in self.buses.values() for d in io.drivers
+                      if d.feedback_on_drive_timer or id(io) in remote), None)
         if found is None:
             return None
         io, d = found
         seen = d.feedback.frames
-        clock = self.clock
-        until = clock.now() + 3 * self.T
+        clock, T = self.clock, self.T
+        until = clock.now() + 3 * T
+        first: float | None = None
+        phase = 0.0
         while clock.now() < until:
             io.receive(POLL_S, clock.now())
-            if d.feedback.frames != seen:
-                return clock.now()
-        log.warning("no feedback frame from %s within 3 periods: the schedule is not anchored to its timer", d.joint)
-        return None
+            if d.feedback.frames == seen:
+                continue
+            seen = d.feedback.frames
+            t = clock.now()
+            if first is None:
+                first, phase = t, t
+                until = t + self.PHASE_PERIODS * T
+            else:                 # the same instant of the timer's period, one or more periods on
+                phase = min(phase, t - round((t - first) / T) * T)
+        if first is None:
+            log.warning("no feedback frame from %s within 3 periods: the schedule is not anchored to its timer",
+                        d.joint)
+            return None
+        return phase
 
     def begin(self, now: float | None = None) -> None:
         """Anchor the schedule and start the controller from the measured state (bumpless)."""
@@ -249,8 +271,8 @@ class ControlLoop:
         self.estimate.reset(q, stamps)
         self.reader.reset()
         start = self.sync_start
-        if start is None and self._drive_timed_feedback:
-            start = self._drive_timer_phase()
+        if start is None and (self._drive_timed_feedback or self._remote_sync):
+            start = self._feedback_phase()
             now = self.clock.now()
         self.pacer.anchor(now, start)
         rec.k = 0

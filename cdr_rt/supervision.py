@@ -169,7 +169,9 @@ class BusTap:
             self._error(msg)
             return
         if aid in self.sent and not msg.is_extended_id and not self._owned(msg):
-            if msg.is_rx:
+            # a SYNC of ours run by the endpoint comes back received: counted as an echo, whose
+            # rate against our producer's still shows a second master's SYNC
+            if msg.is_rx and not (aid == SYNC_ID and self.io.sync_in_endpoint):
                 self.foreign += 1
                 self.foreign_last = describe_frame(msg)
             else:
@@ -392,6 +394,13 @@ class BusLoad(Monitor):
         return out
 
 
+# SYNC frames of a producer run by the endpoint (socketcand's broadcast manager) that may still be
+# on their way when a count begins: a frame there is now and then 5-15 ms late on this machine (the
+# socketcand run file's feedback timeout is 20 periods for the same reason). A second master's SYNC
+# at the same rate doubles the count within a few tens of periods all the same.
+ENDPOINT_SYNC_IN_TRANSIT = 20
+
+
 class SecondMaster(Monitor):
     """Frames with our ids that we did not send: SYNC or NMT from another CANopen master, a drive's command."""
 
@@ -425,6 +434,8 @@ class SecondMaster(Monitor):
                 io = tap.io
                 if aid == SYNC_ID and io.sync_task is not None and io.sync_period:
                     allowed += int((rec.woke - t0) / io.sync_period) + 1 + self.cfg.echo_slack
+                    if io.sync_in_endpoint:      # the frames still on their way (TCP) when the count began
+                        allowed += ENDPOINT_SYNC_IN_TRANSIT
                 if echoed > allowed:
                     self.detected = (f"bus {tap.name}: {echoed} frames with id 0x{aid:03X} from this host against "
                                      f"{allowed} we produced (another master on this PC)")

@@ -7,6 +7,7 @@ flag that the loop turns into a fault, never an exception inside the control cyc
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -16,6 +17,8 @@ import can
 from .base import BringupError, Driver, ProtocolError
 from .watchdogs import sync_producer
 
+log = logging.getLogger(__name__)
+
 # How long an explicit reset may spend reconnecting a bus that vanished.
 REOPEN_TIMEOUT = 3.0
 
@@ -24,10 +27,14 @@ class BusIO:
     """One python-can bus and the drivers on it."""
 
     def __init__(self, name: str, bus: can.BusABC, drivers: Iterable[Driver],
-                 opener: Callable[[], can.BusABC] | None = None):
+                 opener: Callable[[], can.BusABC] | None = None,
+                 periodic: Callable[[list[can.Message], float], Any] | None = None):
         self.name = name
         self.bus = bus
         self.opener = opener          # reopens the bus after it vanished (explicit reset only)
+        # a cyclic job run by the endpoint itself where python-can's interface would use a thread
+        # of this process (drivers.cyclic: socketcand's BCM mode); bus.send_periodic otherwise
+        self.periodic = periodic
         self.broken = False
         self.drivers = list(drivers)
         self.needs_sync = any(d.needs_sync for d in self.drivers)
@@ -35,6 +42,7 @@ class BusIO:
         # a periodic SYNC producer (start_sync), or None: sync() sends one
         self.sync_task: can.broadcastmanager.CyclicSendTaskABC | None = None
         self.sync_period: float | None = None
+        self.sync_phase_known = True  # False: the producer's first SYNC is not known on this side
         self.unowned = 0
         self.rejected = 0
         self.received = 0
@@ -152,8 +160,10 @@ class BusIO:
     def start_sync(self, period: float, now: float) -> float | None:
         """Start a SYNC producer independent of the control thread (python-can's `send_periodic`:
         the kernel's broadcast manager on SocketCAN, the simulated robot's clock on cdr_sim, a
-        python-can thread elsewhere). Returns the first SYNC's time on the loop's clock (`now`
-        where the interface cannot say), or None where no drive on this bus needs SYNC."""
+        python-can thread elsewhere; socketcand's broadcast manager where `periodic` says so).
+        Returns the first SYNC's time on the loop's clock (`now` for a thread started here), or
+        None where no drive on this bus needs SYNC or the producer runs elsewhere on a clock of
+        its own (`sync_phase_known` False: the loop anchors on the drives' feedback)."""
         if not self.needs_sync:
             return None
         self.stop_sync()
@@ -162,16 +172,32 @@ class BusIO:
         src = self.sync_source
         assert src is not None                   # needs_sync: a drive's SYNC counter made one
         frames = [src.frame() for _ in range(max(1, src.overflow))]
-        try:
-            self.sync_task = self.bus.send_periodic(frames, period)
-        except (can.CanError, OSError, NotImplementedError) as exc:
-            self.sync_task = None
-            self.last_error = f"SYNC producer: {type(exc).__name__}: {exc}"
-            return None
+        self.sync_task = None
+        if self.periodic is not None:
+            try:
+                self.sync_task = self.periodic(frames, period)
+            except (can.CanError, OSError, ValueError, NotImplementedError) as exc:
+                log.warning("bus %s: the endpoint cannot run the SYNC itself (%s: %s); python-can's "
+                            "periodic transmit runs it instead", self.name, type(exc).__name__, exc)
+        if self.sync_task is None:
+            try:
+                self.sync_task = self.bus.send_periodic(frames, period)
+            except (can.CanError, OSError, NotImplementedError) as exc:
+                self.sync_task = None
+                self.last_error = f"SYNC producer: {type(exc).__name__}: {exc}"
+                return None
         if hasattr(self.sync_task, "on_error"):   # python-can's own thread: its failure is a bus fault
             self.sync_task.on_error = self._sync_failed
         self.sync_period = period
-        return getattr(self.sync_task, "start_time", now)
+        start = getattr(self.sync_task, "start_time", now)
+        self.sync_phase_known = start is not None
+        return start
+
+    @property
+    def sync_in_endpoint(self) -> bool:
+        """Our SYNC is produced by the endpoint (socketcand's broadcast manager): its frames come
+        back as received frames, like another node's, and are ours all the same."""
+        return self.sync_task is not None and not self.sync_phase_known
 
     def _sync_failed(self, exc: Exception) -> bool:
         """python-can's producer thread could not send (a socketcand server gone, an interface

@@ -1,9 +1,13 @@
 """A socketcand-compatible server on 127.0.0.1 with the simulated robot behind it.
 
 A service in another process connects with python-can's own `socketcand` interface.
-Protocol (linux-can/socketcand rawmode): `< hi >` on accept; `< open CHAN >` and
-`< rawmode >` each answered `< ok >` in its own segment; the client sends
-`< send ID DLC b0 b1 ... >`; the server emits `< frame ID SECS.USECS HEXDATA >`.
+Protocol (linux-can/socketcand): `< hi >` on accept; `< open CHAN >` answered `< ok >` puts the
+session in BCM mode; `< rawmode >` (answered `< ok >`, each reply in its own segment) switches it to
+raw mode, where the server emits every frame on the bus as `< frame ID SECS.USECS HEXDATA >`.
+Both modes take `< send ID DLC b0 b1 ... >`. BCM mode also takes the broadcast manager's cyclic
+jobs, `< add SECS USECS ID DLC b0 ... >` and `< delete ID >`: a job runs on the simulated robot's
+own clock (`SimRobot.send_periodic`), as socketcand's runs in the server host's kernel, so a
+client's scheduling never moves its frames; it is removed when its session closes.
 
 A client that stops reading (a frozen daemon: SIGSTOP) never stalls the simulated robot: the
 world's thread writes a frame with one non-blocking send; what the socket cannot take waits in a
@@ -57,6 +61,8 @@ class _Client:
         self._flushing = False
         self._wake = threading.Event()
         self.dropped = 0                       # frames lost to a client that stopped reading
+        self.raw = False                       # raw mode (every frame pushed) or BCM mode (the default)
+        self.jobs: dict[int, object] = {}      # BCM mode: cyclic jobs by CAN id (their tasks' stop())
 
     def _send(self, data: bytes) -> None:
         with self._wlock:
@@ -132,6 +138,9 @@ class _Client:
         finally:
             self.open = False
             self._wake.set()
+            for job in self.jobs.values():
+                job.stop()                     # type: ignore[attr-defined]
+            self.jobs.clear()
             if self.channel:
                 robot.detach(self.channel, self)
             self.conn.close()
@@ -150,14 +159,44 @@ class _Client:
             time.sleep(0.01)               # its own segment: python-can reads the reply alone
             self._send(b"< ok >")
             time.sleep(0.01)
+            self.raw = True
             robot.attach(self.channel, self)
         elif word[0] == "send" and self.channel:
             try:
                 robot.deliver(self.channel, parse_send(line), self)
             except ValueError as exc:
                 log.warning("socketcand client %s: %s", self.addr, exc)
+        elif word[0] in ("add", "delete") and self.channel and not self.raw:
+            try:
+                self._job(word, robot)
+            except ValueError as exc:
+                log.warning("socketcand client %s: %s", self.addr, exc)
+                self._send(f"< error {exc} >".encode())
         else:
             self._send(b"< error unknown command >")
+
+
+    def _job(self, word: list[str], robot) -> None:
+        """BCM mode's `< add SECS USECS ID DLC b0 ... >` (a job for that id replaces the last one)
+        and `< delete ID >`; raises ValueError naming what is wrong."""
+        if word[0] == "delete":
+            if len(word) != 2:
+                raise ValueError(f"delete takes one CAN id: {' '.join(word)!r}")
+            job = self.jobs.pop(int(word[1], 16), None)
+            if job is None:
+                raise ValueError(f"no cyclic job for id {word[1]}")
+            job.stop()                         # type: ignore[attr-defined]
+            return
+        if len(word) < 5:
+            raise ValueError(f"add takes SECS USECS ID DLC and the data bytes: {' '.join(word)!r}")
+        period = int(word[1]) + int(word[2]) * 1e-6
+        msg = parse_send("< send " + " ".join(word[3:]) + " >")
+        if period <= 0.0:
+            raise ValueError(f"a cyclic job needs an interval above 0, got {word[1]} s {word[2]} us")
+        old = self.jobs.pop(msg.arbitration_id, None)
+        if old is not None:
+            old.stop()                         # type: ignore[attr-defined]
+        self.jobs[msg.arbitration_id] = robot.send_periodic(self.channel, [msg], period, self)
 
 
 class SocketcandServer:

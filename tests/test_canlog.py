@@ -110,7 +110,13 @@ def test_python_can_logger_on_cdr_sim_serve_writes_epoch_times(tmp_path):
         while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
             time.sleep(0.1)
         logger.send_signal(__import__("signal").SIGINT)
-        logger.wait(timeout=20)
+        try:
+            logger.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            logger.kill()
+            raise AssertionError(f"can.logger did not stop on SIGINT; it wrote "
+                                 f"{out.stat().st_size if out.exists() else 'no file'}; its stderr: "
+                                 f"{logger.communicate()[1].decode(errors='replace')[-3000:]}") from None
         t_end = time.time()
     finally:
         serve.terminate()

@@ -8,6 +8,12 @@ case: ../cases/case1.yaml
 loop:
   period: 0.001
   clock: realtime
+  # The TPDOs cross the TCP hop after the server's SYNC: wake 0.4 periods after it and wait up to
+  # 0.45 more (CiA 402 applies the command at the next SYNC however late it left: no cost in
+  # delay). Measured (rt_validate --only socketcand --scale 0.1): with the defaults 0.25/0.3, RMS
+  # after 1 s 0.062/0.076 deg and 2.0 k wait timeouts a minute; with these, 0.042/0.043 and 100.
+  read_offset: 0.4
+  read_wait: 0.45
 safety:
   reaction: disable
   fallback: tde_pd
