@@ -7,8 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cdr_rt.config import load_section
 from cdr_rt.controllers import REGISTRY, Measurement, Reference, make_controller
 from cdr_rt.controllers.base import params_as_arrays
+from cdr_rt.schema import ConfigError
 
 from helpers import CONTROLLERS, controller_cfg, examples
 
@@ -113,6 +115,32 @@ def test_van_eq26_freezes_inside_dead_band():
     k0 = c.k4hat.copy()
     c.update(meas([-0.01, -0.01], [0.1, 0.1]), ref([0.0, 0.0]))
     assert np.all(c.k4hat == k0)
+
+
+def test_van_k4_max_stops_the_drift_at_its_bound_and_the_watchdog_sees_a_gain_above_it():
+    """The robot form's projection: k4hat grows by eq (23) up to k4_max and stays there; the
+    paper's form (k4_max null) passes the same bound. A k4hat above its bound (a bug writing it)
+    is what the safety stage's adaptive-gain watchdog reports."""
+    cfg = controller_cfg("van_pid_nftsm")
+    bounded = REGISTRY["van_pid_nftsm"](params_as_arrays(dataclasses.replace(cfg.gains, k4_max=(3.0, 5.0))), T,
+                                        cfg.estimation)
+    free = REGISTRY["van_pid_nftsm"](params_as_arrays(cfg.gains), T, cfg.estimation)
+    for c in (bounded, free):
+        c.reset(meas([0.0, 0.0]), ref([0.0, 0.0]))
+        for _ in range(400):
+            c.update(meas([-0.2, -0.2], [1.0, 1.0]), ref([0.0, 0.0]))
+    assert np.array_equal(bounded.k4hat, [3.0, 5.0])
+    assert np.all(free.k4hat > [3.0, 5.0])
+    assert bounded.gains_out_of_bounds() == [] and free.gains_out_of_bounds() == []
+    bounded.k4hat = np.array([3.0, 5.5])
+    assert bounded.gains_out_of_bounds() == ["k4hat"]
+
+
+def test_van_k4_init_above_k4_max_is_a_config_error(tmp_path):
+    path = tmp_path / "van.yaml"
+    path.write_text("type: van_pid_nftsm\ngains: {k4_init: 30.0, k4_max: [20.0, 40.0]}\n")
+    with pytest.raises(ConfigError, match="k4_init: must not exceed k4_max"):
+        load_section("controller", path)
 
 
 # ----------------------------------------------------------------- batching, independence, bumpless

@@ -14,7 +14,7 @@ from helpers import CONFIGS, lockstep_run
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the lean path needs numba (the 'sim' extra)")
 
-CONTROLLERS = ("pid_nftsm_robot", "pid_nftsm", "wang_nftsm", "van_pid_nftsm", "tde_pd", "pid")
+CONTROLLERS = ("pid_nftsm_robot", "pid_nftsm", "wang_nftsm", "van_pid_nftsm", "van_pid_nftsm_robot", "tde_pd", "pid")
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)

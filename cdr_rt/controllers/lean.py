@@ -198,7 +198,7 @@ def step_wang_nftsm(p, st, inp, out, T):
 
 
 # ---------------------------------------------------------------- van_pid_nftsm (20)-(26)
-VN = ("th1", "th2", "mu1", "mu2", "k1p", "k1i", "k1d", "c", "a", "xi", "ed_floor", "eq26")
+VN = ("th1", "th2", "mu1", "mu2", "k1p", "k1i", "k1d", "c", "a", "xi", "ed_floor", "eq26", "k4_max")
 VN_STATE = ("int_s1", "int_sw", "k4hat")
 VN_OUT = ("e", "ed", "s1", "s1_pid", "k4hat", "u_hat", "ed_singular", "nhat")
 
@@ -226,7 +226,7 @@ def step_van_pid_nftsm(p, st, inp, out, T):
         rate = abs(s1_pid) / c                                              # (23)
         if eq26 > 0.5 and abs(s1_pid) < xi:                                 # (26)
             rate = 0.0
-        k4 = st[j, s0 + 2] + T * rate
+        k4 = min(st[j, s0 + 2] + T * rate, p[j, b + 12])
         int_sw = st[j, s0 + 1] + T * (k4 + a_) * _sgn(s1_pid)              # (22)
         sing = aed_f ** (1.0 - th2)
         u_hat = sing / (mu2 * th2 * k1d) * (k1p * s1 + k1i * int_s1 + int_sw)

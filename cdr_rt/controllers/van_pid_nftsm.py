@@ -23,6 +23,9 @@ class VanPidNftsmGains:
     c: Vec = spec((0.2, 0.15), positive(), doc="adaptation divisor c (eq 23)")
     a: Vec = spec(0.5, positive(), doc="switching margin a (eq 22)")
     k4_init: Vec = spec(1.0, nonneg(), doc="k4hat(0); paper: k3min")
+    k4_max: Vec | None = spec(None, positive(),
+                              doc="upper bound of k4hat (a projection on eq 23/26); paper: none (null), k4hat only "
+                                  "grows")
     adaptation: Literal["eq23", "eq26"] = spec("eq23", doc="eq23: always grows; eq26: frozen while |s1PID| < xi")
     xi: Vec = spec(0.05, positive(), doc="Xi, the dead band of eq (26)")
     ed_floor: Vec = spec(1e-6, positive(),
@@ -36,6 +39,8 @@ class VanPidNftsmGains:
         t2 = t2 * n if len(t2) == 1 else t2
         if any(a <= b for a, b in zip(t1, t2)):
             err("th1", f"must be greater than th2 (th1 > th2), got th1={self.th1}, th2={self.th2}")
+        if self.k4_max is not None and np.any(np.asarray(self.k4_init, float) > np.asarray(self.k4_max, float)):
+            err("k4_init", f"must not exceed k4_max, got k4_init={self.k4_init}, k4_max={self.k4_max}")
 
 
 class VanPidNftsm(Controller):
@@ -44,6 +49,7 @@ class VanPidNftsm(Controller):
     name = "van_pid_nftsm"
     label = "PID-NFTSM (M. Van)"
     adaptive_gain = "k4hat"
+    gain_bounds = {"k4hat": (None, "k4_max")}
     sliding_variable = "s1_pid"
     Gains = VanPidNftsmGains
     _state_names = ("int_s1", "int_sw", "k4hat")
@@ -53,6 +59,8 @@ class VanPidNftsm(Controller):
     def _init(self, shape):
         super()._init(shape)
         self.k4hat = np.broadcast_to(self.p["k4_init"], shape).astype(float)
+        if self.p["k4_max"] is None:          # the paper's: unbounded (both paths read a number)
+            self.p["k4_max"] = np.array(np.inf)
 
     def _update(self, m: Measurement, r: Reference):
         p = self.p
@@ -71,7 +79,7 @@ class VanPidNftsm(Controller):
         rate = np.abs(s1_pid) / p["c"]                                                 # (23)
         if p["adaptation"] == "eq26":
             rate = np.where(np.abs(s1_pid) < p["xi"], 0.0, rate)                       # (26)
-        self.k4hat = self.k4hat + T * rate
+        self.k4hat = np.minimum(self.k4hat + T * rate, p["k4_max"])
         self.int_sw = self.int_sw + T * (self.k4hat + p["a"]) * np.sign(s1_pid)        # (22)
         sing = aed_f ** (1.0 - p["th2"])                                               # |ed|^(1-th2)
         u_hat = sing / (p["mu2"] * p["th2"] * p["k1d"]) * (p["k1p"] * s1 + p["k1i"] * self.int_s1

@@ -14,6 +14,14 @@ gains:
   a: 0.5
   k4_init: 1.0              # k3min
   adaptation: eq23
+  # The robot form bounds k4hat at the proposed law's k3max (20): eq (23) only grows, and on a
+  # robot it grows without end. Measured in lockstep (the default run, case 1 repeated, the
+  # wall-clock timing emulation of tests/test_timing_emulation.py): unbounded, k4hat passed 1600
+  # by 60 s and the run latched tracking_error at 82 s (the real-time run lost the elbow at 87 s);
+  # bounded at 20, 300 s at RMS after 1 s 0.062/0.044 deg, max 0.27/0.15. The study form
+  # (van_pid_nftsm.yaml) keeps the paper's unbounded drift.
+  k4_max: 20.0
+  mbar: [0.15, 0.09]        # per joint, with a TDE margin (pid_nftsm_robot.yaml says why)
 estimation:
   tde_delay: 1
   velocity_filter: {order: 2, cutoff_hz: 70.0}
