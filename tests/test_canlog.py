@@ -103,20 +103,30 @@ def test_python_can_logger_on_cdr_sim_serve_writes_epoch_times(tmp_path):
         channel = line.rsplit("channels ", 1)[1].strip()
         out = tmp_path / "sniff.asc"
         t_start = time.time()
-        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", channel,
-                                   "--bus-kwargs", "host=127.0.0.1", f"port={port}", "-f", str(out)],
-                                  cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
-            time.sleep(0.1)
-        logger.send_signal(__import__("signal").SIGINT)
+        # its stderr to a file, never an unread pipe: python-can's socketcand client logs a WARNING
+        # on every TCP read that ends inside a frame, and once a 64 KB pipe is full the logger blocks
+        # on that write (it then neither logs frames nor stops on SIGINT: seen once, leaving it
+        # spinning after the test)
+        err = tmp_path / "logger.err"
+        with open(err, "wb") as err_file:
+            logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", channel,
+                                       "--bus-kwargs", "host=127.0.0.1", f"port={port}", "-f", str(out)],
+                                      cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=err_file)
         try:
-            logger.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            logger.kill()
-            raise AssertionError(f"can.logger did not stop on SIGINT; it wrote "
-                                 f"{out.stat().st_size if out.exists() else 'no file'}; its stderr: "
-                                 f"{logger.communicate()[1].decode(errors='replace')[-3000:]}") from None
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
+                time.sleep(0.1)
+            logger.send_signal(__import__("signal").SIGINT)
+            try:
+                logger.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                raise AssertionError(f"can.logger did not stop on SIGINT; it wrote "
+                                     f"{out.stat().st_size if out.exists() else 'no file'}; its stderr: "
+                                     f"{err.read_text(errors='replace')[-3000:]}") from None
+        finally:
+            if logger.poll() is None:
+                logger.kill()
+                logger.wait(10)
         t_end = time.time()
     finally:
         serve.terminate()
