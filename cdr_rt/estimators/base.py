@@ -220,3 +220,14 @@ class KernelEstimator:
         self._step(z, p, v, np.full(p.shape[1], self.period), v, v, np.empty((2, p.shape[1])),
                    self.period, self.max_gap)
 
+
+
+class ModelEstimator(KernelEstimator):
+    """A kernel estimator with a model of the joint (ESO, Levant, Kalman): its configuration section,
+    and the applied torque as a known input where that section says so."""
+
+    def __init__(self, cfg: Any, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
+                 mbar: np.ndarray | None = None):
+        self.cfg = cfg
+        self.torque_input = cfg.torque_input
+        super().__init__(period, max_gap_periods, torque_delay, mbar)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..schema import Vec, positive, spec
-from .base import KernelEstimator, per_joint
+from .base import ModelEstimator, per_joint
 
 
 @dataclass(frozen=True)
@@ -88,17 +88,11 @@ def eso_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
         out[1, i] = z[2, i] + b0 * u_pair[i]
 
 
-class ExtendedStateObserver(KernelEstimator):
+class ExtendedStateObserver(ModelEstimator):
     """`method: eso`: the linear ESO of Han, Gao's bandwidth, Miklosovic-Radke-Gao's current discrete form."""
 
     METHOD = "eso"
     STEP = staticmethod(eso_step)
-
-    def __init__(self, cfg: ESOConfig, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
-                 mbar: np.ndarray | None = None):
-        self.cfg = cfg
-        self.torque_input = cfg.torque_input
-        super().__init__(period, max_gap_periods, torque_delay, mbar)
 
     def _params(self, shape, b0):
         w = 2.0 * math.pi * per_joint(self.cfg.bandwidth_hz, shape, "eso.bandwidth_hz")

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..schema import Vec, positive, spec
-from .base import KernelEstimator, compiled, per_joint
+from .base import ModelEstimator, compiled, per_joint
 
 # z rows: 0 q, 1 qd, 2 a (or f), 3 last sample, 4..9 covariance (p00 p01 p02 p11 p12 p22)
 # p rows: 0 b0, 1 qc (r = 1), 2..7 the steady-state covariance at the nominal period
@@ -125,7 +125,7 @@ def steady_covariance(qc: np.ndarray, period: float, iterations: int = 20000) ->
     return z[4:].copy()
 
 
-class KalmanFilter(KernelEstimator):
+class KalmanFilter(ModelEstimator):
     """`method: kalman`: a Kalman filter on (q, qd, qdd), or on (q, qd, -N/Mbar) with the torque as input."""
 
     METHOD = "kalman"
@@ -134,10 +134,8 @@ class KalmanFilter(KernelEstimator):
 
     def __init__(self, cfg: KalmanConfig, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
                  mbar: np.ndarray | None = None):
-        self.cfg = cfg
-        self.torque_input = cfg.torque_input
-        self._steady: dict[float, np.ndarray] = {}
-        super().__init__(period, max_gap_periods, torque_delay, mbar)
+        self._steady: dict[float, np.ndarray] = {}      # before the base's warm-up builds the parameters
+        super().__init__(cfg, period, max_gap_periods, torque_delay, mbar)
 
     def _params(self, shape, b0):
         w = 2.0 * math.pi * per_joint(self.cfg.bandwidth_hz, shape, "kalman.bandwidth_hz")

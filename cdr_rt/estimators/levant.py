@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..schema import Vec, positive, spec
-from .base import KernelEstimator, per_joint
+from .base import ModelEstimator, per_joint
 
 L0, L1, L2 = 1.1, 1.5 * math.sqrt(2.0), 2.0
 
@@ -100,17 +100,11 @@ def levant_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
         out[1, i] = z[2, i] + b0 * u_pair[i]
 
 
-class LevantDifferentiator(KernelEstimator):
+class LevantDifferentiator(ModelEstimator):
     """`method: levant`: Levant's second-order robust exact differentiator, Livne-Levant discretisation."""
 
     METHOD = "levant"
     STEP = staticmethod(levant_step)
-
-    def __init__(self, cfg: LevantConfig, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
-                 mbar: np.ndarray | None = None):
-        self.cfg = cfg
-        self.torque_input = cfg.torque_input
-        super().__init__(period, max_gap_periods, torque_delay, mbar)
 
     def _params(self, shape, b0):
         lip = per_joint(self.cfg.lipschitz, shape, "levant.lipschitz")
