@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import os
 import threading
 import time
@@ -14,7 +15,7 @@ from pathlib import Path
 import can
 
 from cdr_rt.config import load_section
-from drivers import host_heartbeats
+from drivers import ProtocolError, host_heartbeats
 from sim_bus.firmware import TWINS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -164,3 +165,21 @@ class TwinHost:
 
 
 __all__ = ["CONFIGS", "ROOT", "BusSpy", "TwinHost", "cycles", "host_heartbeats", "robot", "wait_for"]
+
+
+def decode_fuzzed(d, arb: int, data: bytes, velocity_reported: bool = True) -> None:
+    """One fuzzed frame through a driver's decoder: either a ProtocolError naming the frame's id,
+    or finite feedback (position, and velocity where the protocol reports one), never another
+    exception or an infinite torque or velocity."""
+    msg = can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+    if not d.owns(msg):
+        return
+    try:
+        d.handle(msg, 1.0)
+    except ProtocolError as exc:
+        assert f"0x{arb:03X}" in str(exc)     # names the frame id and its bytes
+        return
+    if d.feedback.frames:
+        assert math.isfinite(d.feedback.position)
+        assert math.isfinite(d.feedback.velocity) or not velocity_reported
+    assert not math.isinf(d.feedback.torque) and not math.isinf(d.feedback.velocity)

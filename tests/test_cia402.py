@@ -3,9 +3,7 @@ as the master (PDO configuration through its pdo API, transmission types, NMT re
 counter, heartbeat consumer, RPDO deadline), and the driver's bring-up of those options."""
 
 import dataclasses
-import math
 
-import can
 import canopen
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError
@@ -22,7 +20,7 @@ from drivers.cia402 import Cia402Driver, SyncProducer
 from drivers.watchdogs import sync_producer
 from sim_bus.firmware.cia402 import STATUS, object_dictionary
 
-from drives_helpers import BusSpy, TwinHost, cycles, robot
+from drives_helpers import BusSpy, TwinHost, cycles, decode_fuzzed, robot
 from helpers import CONFIGS, examples
 
 
@@ -111,18 +109,7 @@ def test_state_machine_vectors():
        st.binary(min_size=0, max_size=8))
 def test_decoder_never_raises_foreign_errors_or_nonfinite(arb, data):
     j = robot("cia402").joints[0]
-    d = Cia402Driver(j.name, j.driver, 0.001)
-    msg = can.Message(arbitration_id=arb, data=data, is_extended_id=False)
-    if not d.owns(msg):
-        return
-    try:
-        d.handle(msg, 1.0)
-    except ProtocolError as exc:
-        assert f"0x{arb:03X}" in str(exc)     # names the frame id and its bytes
-        return
-    if d.feedback.frames:
-        assert math.isfinite(d.feedback.position)
-    assert not math.isinf(d.feedback.torque) and not math.isinf(d.feedback.velocity)
+    decode_fuzzed(Cia402Driver(j.name, j.driver, 0.001), arb, data, velocity_reported=j.driver.cia402.velocity_mapped)
 
 
 # ---------------------------------------------------------------- the twin, mastered by canopen

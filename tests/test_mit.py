@@ -1,19 +1,17 @@
 """MIT mode: byte-exact vectors, reply dispatch and unwrap, and the firmware's CAN timeout."""
 
 import dataclasses
-import math
 
 import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import ProtocolError
 from drivers import mit as M
 from drivers.mit import MitDriver
 from sim_bus.firmware.mit import MitTwin
 
-from drives_helpers import robot
+from drives_helpers import decode_fuzzed, robot
 from helpers import examples
 
 AK80_9 = M.Ranges(12.5, 50.0, 18.0, 500.0, 5.0)
@@ -148,15 +146,4 @@ def test_drive_timeout_reasons():
 @settings(max_examples=examples(300), deadline=None)
 @given(st.one_of(st.just(0x000), st.integers(0, 0x7FF)), st.binary(min_size=0, max_size=8))
 def test_decoder_never_raises_foreign_errors_or_nonfinite(arb, data):
-    d = _mit_driver()
-    msg = can.Message(arbitration_id=arb, data=data, is_extended_id=False)
-    if not d.owns(msg):
-        return
-    try:
-        d.handle(msg, 1.0)
-    except ProtocolError as exc:
-        assert f"0x{arb:03X}" in str(exc)
-        return
-    if d.feedback.frames:
-        assert math.isfinite(d.feedback.position) and math.isfinite(d.feedback.velocity)
-        assert not math.isinf(d.feedback.torque)
+    decode_fuzzed(_mit_driver(), arb, data)

@@ -21,7 +21,7 @@ from drivers.odrive import OdriveDriver
 from sim_bus.firmware.odrive import OdriveTwin
 from sim_bus.world import SimRobot
 
-from drives_helpers import CONFIGS, BusSpy, cycles, robot, wait_for
+from drives_helpers import CONFIGS, BusSpy, cycles, decode_fuzzed, robot, wait_for
 from helpers import examples
 
 DBC = Path(odrive_can.__file__).parent / "dbc" / "odrive-cansimple-0.6.10.dbc"
@@ -249,17 +249,7 @@ def test_drive_timeout_reasons():
 @settings(max_examples=examples(300), deadline=None)
 @given(st.one_of(st.sampled_from([0x021, 0x029]), st.integers(0, 0x7FF)), st.binary(min_size=0, max_size=8))
 def test_decoder_never_raises_foreign_errors_or_nonfinite(arb, data):
-    d = _driver()
-    msg = can.Message(arbitration_id=arb, data=data, is_extended_id=False)
-    if not d.owns(msg):
-        return
-    try:
-        d.handle(msg, 1.0)
-    except ProtocolError as exc:
-        assert f"0x{arb:03X}" in str(exc)
-        return
-    if d.feedback.frames:
-        assert math.isfinite(d.feedback.position) and math.isfinite(d.feedback.velocity)
+    decode_fuzzed(_driver(), arb, data)
 
 
 def test_a_fresh_master_clears_the_watchdog_error_its_predecessor_left(launched):
