@@ -230,13 +230,15 @@ def test_startup_failure_is_one_clear_line(tmp_path):
     text = run.read_text().replace(f"robot: {CONFIGS / 'robots' / 'paper_2dof.yaml'}", "robot: robot.yaml")
     run.write_text(text)
     robot = (CONFIGS / "robots" / "paper_2dof.yaml").read_text()
-    robot = re.sub(r"interface: cdr_sim.*", "interface: socketcand\n    options: {host: 127.0.0.1, port: 9}", robot)
+    # a robot PC whose CAN interface is missing (or a kernel without SocketCAN, as here): python-can
+    # fails at once (a socketcand server that is not there costs its client's 10 s of retries)
+    robot = re.sub(r"interface: cdr_sim.*\n(\s+)channel: .*", r"interface: socketcan\n\1channel: cdrmissing0", robot)
     (tmp_path / "robot.yaml").write_text(robot)
     proc = start(tmp_path, run)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 1
     lines = [l for l in err.splitlines() if l.startswith("cdr-rt:")]
-    assert len(lines) == 1 and "cannot open bus 'sim0'" in lines[0]
+    assert len(lines) == 1 and "cannot open bus 'sim0' (socketcan:cdrmissing0)" in lines[0], lines
 
 
 def test_bad_config_exits_2(tmp_path):
