@@ -230,7 +230,8 @@ class ControlLoop:
         to cycle whether this period's sample or the last one's is read: measured in real time on
         the ODrive robot, RMS after 1 s 0.67-0.95 deg (0.037 in lockstep).
         The drive's crystal is not the host's: its phase drifts (tens of ppm on real drives), which
-        the bounded read wait and the SYNC-count realignment absorb, but nothing re-anchors it yet."""
+        the bounded read wait and the SYNC-count realignment absorb without re-anchoring (measured at
+        +-200 ppm in lockstep: tests/test_timing_emulation.py, plant.drive_clock_ppm)."""
         remote = {id(io) for io in self._remote_sync}
         found = next(((io, d) for io in self.buses.values() for d in io.drivers
                       if d.feedback_on_drive_timer or id(io) in remote), None)

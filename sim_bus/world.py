@@ -146,6 +146,11 @@ class SimRobot:
         for tw in self.twins:
             tw.power_on(self.t)
         self._at(self.period, self._period_boundary)
+        # drives whose timers run on a crystal of their own (plant.drive_clock_ppm)
+        ppm = np.broadcast_to(np.asarray(robot.plant.drive_clock_ppm, dtype=float), (n,))
+        for i, tw in enumerate(self.twins):
+            if ppm[i] != 0.0 and hasattr(tw, "start_own_clock"):
+                self._own_timer(tw, tw.start_own_clock(float(ppm[i])), 0.5 * self.period)
 
     def _warm_up(self) -> None:
         """Compile (or load) the numba kernels now, not in the middle of a real-time run."""
@@ -300,6 +305,16 @@ class SimRobot:
             qd = self.plant.qd[0]
             for i, tw in enumerate(self.twins):
                 tw.q, tw.qd = float(self._meas[i]), float(qd[i])
+
+    def _own_timer(self, tw, period: float, t: float) -> None:
+        """A drive's timer on its own crystal: at t, then every `period` of world time."""
+        n = itertools.count(1)
+
+        def fire(now: float) -> None:
+            self._sample_twins()
+            tw.on_own_timer(now)
+            self._at(t + next(n) * period, fire)     # on the crystal's own schedule, whenever this ran
+        self._at(t, fire)
 
     def _period_boundary(self, t: float) -> None:
         self._sample_twins()

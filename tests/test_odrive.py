@@ -9,6 +9,7 @@ from pathlib import Path
 
 import can
 import cantools
+import numpy as np
 import odrive_can
 import pytest
 from hypothesis import given, settings
@@ -277,3 +278,31 @@ def test_an_error_that_survives_clear_errors_stops_the_bring_up(launched, monkey
     with pytest.raises(BringupError, match=r"shoulder: ODrive node 1 still reports axis error 0x100 .* after "
                                            r"Clear_Errors"):
         L.loop.start()
+
+
+class _Collector:
+    """An endpoint of the simulated bus that keeps what it is sent."""
+
+    receive_own_messages = False
+
+    def __init__(self):
+        self.frames: list[can.Message] = []
+
+    def _push(self, msg, *args):
+        self.frames.append(msg)
+
+
+@pytest.mark.parametrize("ppm", [0.0, 500.0, -500.0])
+def test_a_drives_own_crystal_times_its_estimates(ppm):
+    """plant.drive_clock_ppm: the estimates leave every encoder period of the drive's crystal,
+    T / (1 + ppm 1e-6) of the host's time (ppm 0: the host's period grid)."""
+    run = load_run(CONFIGS / "runs" / "sim_odrive.yaml", {"robot.plant.drive_clock_ppm": ppm})
+    sim = SimRobot(run.robot, run.case, 0.001)
+    ep = _Collector()
+    sim.attach(run.robot.buses["sim0"].channel, ep)
+    sim.advance_to(0.5)
+    est = O.arb_id(1, O.GET_ENCODER_ESTIMATES)
+    stamps = [m.timestamp for m in ep.frames if m.arbitration_id == est]
+    steps = np.diff(stamps)
+    assert len(stamps) > 450
+    assert np.allclose(steps, 0.001 / (1.0 + ppm * 1e-6), rtol=0.0, atol=1e-12), (steps.min(), steps.max())

@@ -212,6 +212,25 @@ def test_a_drive_timers_feedback_anchors_the_schedule_after_it():
     assert np.all(anchored < 1.2 * clean), (anchored, clean)
 
 
+def test_a_drive_crystal_that_drifts_is_absorbed_without_re_anchoring():
+    """A drive's timer on its own crystal (plant.drive_clock_ppm): the phase the schedule was
+    anchored to moves by ppm x T each period. At +-200 ppm (a real drive's crystal is within
+    +-20-50) it moves a whole period every 5 s. An estimate that comes earlier and earlier is read
+    a little older, and relabelled by the SYNC count when it crosses a deadline; one that comes
+    later and later is taken by the bounded read wait (without the wait: 5x the RMS and more).
+    Either way the RMS is the anchored run's. This is why the schedule has no phase-locked loop:
+    measured, there is nothing for one to win here."""
+    clean, _ = _rms_after_1s_on("odrive", 6.0, **{"loop.timing": STRADDLE})
+    fast, lf = _rms_after_1s_on("odrive", 6.0, **{"loop.timing": STRADDLE, "robot.plant.drive_clock_ppm": 200.0})
+    slow, ls = _rms_after_1s_on("odrive", 6.0, **{"loop.timing": STRADDLE, "robot.plant.drive_clock_ppm": -200.0})
+    no_wait, _ = _rms_after_1s_on("odrive", 6.0, **{"loop.timing": STRADDLE, "robot.plant.drive_clock_ppm": -200.0,
+                                                   "loop.read_wait": 0.0})
+    assert lf.reader.ahead > 100                 # the fast crystal's samples do come a SYNC early
+    assert ls.reader.wait_timeouts < 60 and ls.estimate.extrapolated < 60
+    assert np.all(fast < 1.2 * clean) and np.all(slow < 1.2 * clean), (fast, slow, clean)
+    assert np.all(no_wait > 5.0 * clean), (no_wait, clean)
+
+
 def _rms_after_1s_on(protocol, seconds, **over):
     L = launch(lockstep_run(protocol, **over))
     try:

@@ -68,6 +68,10 @@ class PlantConfig:
     actuator: ActuatorConfig = spec(ActuatorConfig())
     substeps: int = spec(5, in_range(1, 1000, False, False), doc="RK4 sub-steps per control period")
     brakes: bool = spec(True, doc="simulated drives hold the motor with a brake while they produce no torque")
+    drive_clock_ppm: Vec = spec(0.0, in_range(-1000, 1000, False, False),
+                                doc="each simulated drive's crystal against the host's clock [ppm]: a timer on the "
+                                    "drive's own clock (ODrive's encoder estimates) runs that much fast (+) or slow; "
+                                    "0 = the host's clock")
 
 
 def check_plant_for(plant: PlantConfig, n_joints: int, err) -> None:

@@ -65,6 +65,7 @@ class OdriveTwin(Twin):
         self._last_enc = -math.inf
         self.ignored = 0           # command frames too short for their signals
         self.position_offset = 0.0  # [rev] subtracted from the encoder: Set_Absolute_Position
+        self.own_clock = False      # the estimates on a timer of the drive's own crystal (start_own_clock)
 
     def power_on(self, t: float) -> None:
         self.state = protocol.AXIS_IDLE
@@ -153,12 +154,22 @@ class OdriveTwin(Twin):
         self.send(message(protocol.arb_id(self.node_id, protocol.GET_ENCODER_ESTIMATES),
                           protocol.encode_f32x2(turns, self.motor_velocity() / (2 * math.pi))))
 
+    def start_own_clock(self, ppm: float) -> float:
+        """The encoder estimates on the drive's own crystal, `ppm` fast against the host's: the
+        world calls on_own_timer every returned period (host time) instead of on its period grid."""
+        self.own_clock = True
+        return self.encoder_period / (1.0 + ppm * 1e-6)
+
+    def on_own_timer(self, t: float) -> None:
+        self._last_enc = t
+        self._send_estimates()
+
     def on_period(self, t: float, q: float, qd: float) -> None:
         super().on_period(t, q, qd)
         if self.state == protocol.AXIS_CLOSED_LOOP and self.enable_watchdog and self.watchdog > 0 and \
                 t - self._fed > self.watchdog + 1e-9:
             self._error(protocol.WATCHDOG_TIMER_EXPIRED)
-        if t - self._last_enc >= self.encoder_period - 1e-9:
+        if not self.own_clock and t - self._last_enc >= self.encoder_period - 1e-9:
             self._last_enc = t
             self._send_estimates()
         if t - self._last_hb >= self.heartbeat_period - 1e-9:
