@@ -234,7 +234,7 @@ class _Window:
     def reset(self) -> None:
         self.ring.clear()
 
-    def add(self, t: float, values: Sequence[float], partial: bool = False) -> tuple[float, np.ndarray] | None:
+    def add(self, t: float, values: Sequence[float], partial: bool = False) -> tuple[float, tuple] | None:
         """Record the counters at time t; return (span, increments) over the last window once it is
         full (or at once with `partial`: a count over less than the window is a lower bound of the
         count over the window, which is what a limit on counts needs)."""
@@ -247,7 +247,7 @@ class _Window:
         span = t - t0
         if span < self.window * (1 - 1e-9) and not partial:
             return None
-        return span, np.subtract(values, v0)
+        return span, tuple(a - b for a, b in zip(values, v0))   # two numbers: no numpy call
 
 
 # ------------------------------------------------------------------ monitors
@@ -459,25 +459,27 @@ class DriveNumbers(Monitor):
         self.cfg = cfg
         self.T = period
         self.pv_window = cfg.position_velocity_window_s
-        self.pv_tol = np.radians(np.broadcast_to(np.asarray(cfg.position_velocity_tolerance_deg, float), (n,)))
-        self.tq_tol = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,)).copy()
+        # plain lists: per-element access to numpy arrays costs more than these checks
+        self.pv_tol = np.radians(np.broadcast_to(np.asarray(cfg.position_velocity_tolerance_deg, float), (n,))).tolist()
+        self.tq_tol = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,)).tolist()
         self.tq_cycles = cfg.torque_mismatch_cycles
         self._hist: list[collections.deque] = [collections.deque() for _ in range(n)]
-        self._integral = np.zeros(n)
-        self._last = [None] * n                  # (stamp, q, v) of the joint's previous sample
-        self.pv_worst = np.zeros(n)              # largest disagreement seen [rad]
-        self.streak = np.zeros(n, dtype=np.int64)
-        self.tq_worst = np.zeros(n)              # largest torque disagreement seen [N m]
-        self._tau_prev = np.zeros(n)             # the torque sent two cycles ago
+        self._integral = [0.0] * n
+        self._last: list[tuple[float, float, float] | None] = [None] * n   # (stamp, q, v) of the last sample
+        self.pv_worst = [0.0] * n                # largest disagreement seen [rad]
+        self.streak = [0] * n
+        self.tq_worst = [0.0] * n                # largest torque disagreement seen [N m]
+        self._tau_prev = [0.0] * n               # the torque sent two cycles ago
         self._k = -1
 
     def _reset(self) -> None:
         for h in self._hist:
             h.clear()
-        self._last = [None] * len(self.drivers)
-        self._integral[:] = 0.0
-        self.streak[:] = 0
-        self._tau_prev[:] = 0.0
+        n = len(self.drivers)
+        self._last = [None] * n
+        self._integral = [0.0] * n
+        self.streak = [0] * n
+        self._tau_prev = [0.0] * n
 
     def check(self, rec):
         if rec.k < self._k:
@@ -488,17 +490,20 @@ class DriveNumbers(Monitor):
             out = self._position_velocity(rec)
         if not out and self.tq_cycles is not None:
             out = self._torque(rec)
-        self._tau_prev[:] = rec.tau
+        self._tau_prev = rec.tau.tolist()
         return out
 
     def _position_velocity(self, rec):
-        fresh = rec.fresh
+        fresh = rec.fresh.tolist()
+        if not any(fresh):
+            return []
+        q_raw, stamp = rec.q_raw.tolist(), rec.stamp.tolist()
         W = self.pv_window
         for i, d in enumerate(self.drivers):
             if not fresh[i]:
                 continue
             v = d.feedback.velocity
-            q, t = rec.q_raw[i], rec.stamp[i]
+            q, t = q_raw[i], stamp[i]
             if not (math.isfinite(v) and math.isfinite(q) and math.isfinite(t)):
                 continue
             last = self._last[i]
@@ -532,7 +537,7 @@ class DriveNumbers(Monitor):
         return []
 
     def _torque(self, rec):
-        fresh, meas, sent, prev = rec.fresh, rec.tau_meas, rec.tau, self._tau_prev
+        fresh, meas, sent, prev = rec.fresh.tolist(), rec.tau_meas.tolist(), rec.tau.tolist(), self._tau_prev
         ratio = self.cfg.torque_tolerance_ratio
         for i in range(len(self.drivers)):
             m = meas[i]
