@@ -399,6 +399,7 @@ class BusLoad(Monitor):
 # socketcand run file's feedback timeout is 20 periods for the same reason). A second master's SYNC
 # at the same rate doubles the count within a few tens of periods all the same.
 ENDPOINT_SYNC_IN_TRANSIT = 20
+ENDPOINT_RECOUNT_S = 1.0       # [s] how long one count of an endpoint's SYNC runs before it restarts
 
 
 class SecondMaster(Monitor):
@@ -437,11 +438,17 @@ class SecondMaster(Monitor):
                     if io.sync_in_endpoint:      # the frames still on their way (TCP) when the count began
                         allowed += ENDPOINT_SYNC_IN_TRANSIT
                 if echoed > allowed:
-                    self.detected = (f"bus {tap.name}: {echoed} frames with id 0x{aid:03X} from this host against "
-                                     f"{allowed} we produced (another master on this PC)")
+                    where = "from the endpoint" if io.sync_in_endpoint else "from this host"
+                    self.detected = (f"bus {tap.name}: {echoed} frames with id 0x{aid:03X} {where} against "
+                                     f"{allowed} we produced (another master "
+                                     f"{'on the bus' if io.sync_in_endpoint else 'on this PC'})")
                     self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
                     if self.cfg.second_master_fault:
                         return [(SECOND_MASTER, None, self.detected, {"bus": tap.name, "id": aid})]
+            if tap.io.sync_in_endpoint and rec.woke - t0 >= ENDPOINT_RECOUNT_S:
+                # the endpoint's timer is another crystal (a socketcand host): a count that never
+                # restarted would drift past any slack (50 ppm: 20 frames in under 7 minutes)
+                self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
         return []
 
     def status(self) -> dict:

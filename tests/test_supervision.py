@@ -218,6 +218,28 @@ def test_our_own_syncs_echoed_by_this_host_are_not_another_master_twice_as_many_
         assert got == expect, rate
 
 
+def test_an_endpoints_sync_on_its_own_crystal_is_recounted_a_second_master_beside_it_is_not_missed():
+    """socketcand's broadcast manager runs our SYNC on the server host's crystal, and its frames
+    come back received. One that runs 0.2 % fast (40x a real crystal's error) would pass any fixed
+    slack within a minute: the count restarts every second. Twice the rate still latches."""
+    for rate, expect in ((1.002, []), (2.0, [S.SECOND_MASTER])):
+        io, tap, _ = cia_io()
+        io.sync_task, io.sync_period, io.sync_phase_known = object(), T, False   # run by the endpoint
+        mon = S.SecondMaster([tap], SupervisionConfig())
+        got, sent = [], 0.0
+        for k in range(60_000):                              # a minute
+            sent += rate
+            while sent >= 1.0:
+                io.dispatch(cia402.sync_message(), k * T)    # is_rx True: from the server
+                sent -= 1.0
+            got = [c for c, *_ in mon.check(record(k=k, woke=k * T))]
+            if got:
+                break
+        assert got == expect, rate
+        if expect:
+            assert k < 100 and "from the endpoint" in mon.detected and "on the bus" in mon.detected
+
+
 def test_our_commands_from_someone_else_latch_a_drives_answer_does_not():
     io, tap, drivers = cia_io()
     mon = S.SecondMaster([tap], SupervisionConfig())
