@@ -47,7 +47,6 @@ class SocketcandCyclicTask(can.broadcastmanager.CyclicSendTaskABC):
         except BaseException:
             self.sock.close()
             raise
-        self._buf = b""
 
     def _command(self, text: str) -> None:
         self.sock.sendall(text.encode("ascii"))
