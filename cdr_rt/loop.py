@@ -89,7 +89,7 @@ class ControlLoop:
         lc = run.loop
         self.T = lc.period
         self.n = run.n_joints
-        self.safety = Safety(run.robot.joints, run.safety, self.T)
+        self.safety = Safety(run.robot.joints, run.safety, self.T, fast=lc.lean)
         self.stats = LoopStats()
         self.overruns = OverrunMonitor(lc.overrun_warn_rate, lc.overrun_warn_streak)
         self.ring = Ring(self.n, ring_capacity)
@@ -340,16 +340,26 @@ class ControlLoop:
             safety.check_timing(self.stats.streak, self.run_cfg.loop.overrun_fault_after, rec)
         t_est = time.perf_counter()
         self.estimate.update(rec, self.tau)                        # estimate
+        # the safety stage's common case (all within limits) is one compiled test on each side of
+        # the law (Safety.state_ok, .torque_ok); anything else takes the stages that clamp and diagnose
+        fast = safety.fast
         if safety.fault is None:                                   # control
             if self._pending_reference is not None:
                 self._switch_reference(rec)
-            rec.ref = ref = safety.clamp_reference(self.traj.sample(rec.t))
-            safety.check_state(rec.q, rec.qd, ref, rec.k, rec.t)
+            ref = self.traj.sample(rec.t)
+            if not (fast and safety.state_ok(rec.q, rec.qd, ref)):
+                ref = safety.clamp_reference(ref)
+                safety.check_state(rec.q, rec.qd, ref, rec.k, rec.t)
+            rec.ref = ref
         if safety.fault is None:
             self._apply_swap(rec)
-            rec.tau_cmd[:] = self.ctrl.update(Measurement(rec.q, rec.qd, rec.qdd, self.tau, rec.hold), rec.ref)
-            safety.check_controller(self.ctrl, rec.k, rec.t)       # safety
-            tau: np.ndarray | None = safety.limit_torque(rec.tau_cmd, rec.k, rec.t)
+            ctrl = self.ctrl
+            rec.tau_cmd[:] = ctrl.update(Measurement(rec.q, rec.qd, rec.qdd, self.tau, rec.hold), rec.ref)
+            tau: np.ndarray | None = safety.torque_ok(ctrl, rec.tau_cmd) \
+                if fast and type(ctrl) is LeanController else None
+            if tau is None:                                        # safety
+                safety.check_controller(ctrl, rec.k, rec.t)
+                tau = safety.limit_torque(rec.tau_cmd, rec.k, rec.t)
         if safety.fault is not None:
             tau = self._react(rec)
         t_write = time.perf_counter()

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .estimators import compiled
 from .record import CycleRecord
 
 POLL_S = 0.0001        # one bus poll while waiting for fresh feedback (the wait itself is bounded)
@@ -29,21 +30,27 @@ class Reader:
         self.wait_timeouts = 0                # cycles whose wait ended without every sample
         # drive-timed schedules: which SYNC each joint's newest sample belongs to, counted from the
         # samples' own stamps (their spacing in periods), so it survives lost and late frames
-        # plain lists: per-element access to numpy arrays costs more than this bookkeeping
         n = len(self.drivers)
-        self._sample_k: list[int] = [-1] * n
-        self._sample_stamp: list[float] = [0.0] * n
-        self._votes: list[list[int]] = [[0] * 5 for _ in range(n)]    # sample index - cycle index, -2..2
-        self._settled: list[bool] = [False] * n
+        self._sample_k = np.full(n, -1, dtype=np.int64)
+        self._sample_stamp = np.zeros(n)
+        self._votes = np.zeros((n, 5), dtype=np.int64)     # sample index - cycle index, -2..2
+        self._settled = np.zeros(n, dtype=np.bool_)
+        self._relabels = np.zeros(1, dtype=np.int64)
         self.ahead = 0                        # cycles whose read found the next SYNC's samples
-        self.relabelled = 0                   # corrections of a joint's count (Reader.sync_ahead)
+        _sync_ahead(0, 1.0, np.zeros(n, dtype=np.bool_), np.zeros(n), self._sample_k.copy(),
+                    self._sample_stamp.copy(), self._votes.copy(), self._settled.copy(), self._relabels.copy(),
+                    self.VOTE_WINDOW)         # compile (or load) it now, not in the first cycle
+
+    @property
+    def relabelled(self) -> int:
+        """Corrections of a joint's count (Reader.sync_ahead)."""
+        return int(self._relabels[0])
 
     def reset(self) -> None:
         self.frames_seen[:] = [d.feedback.frames for d in self.drivers]
-        n = len(self.drivers)
-        self._sample_k[:] = [-1] * n
-        self._votes[:] = [[0] * 5 for _ in range(n)]
-        self._settled[:] = [False] * n
+        self._sample_k[:] = -1
+        self._votes[:] = 0
+        self._settled[:] = False
 
     VOTE_WINDOW = 200      # fresh samples per joint that settle (and later re-check) its count
 
@@ -66,33 +73,8 @@ class Reader:
         is settled by a vote: over VOTE_WINDOW fresh samples, most reads find their own SYNC's
         sample, and a count whose most common offset from the cycle is not 0 is corrected by it.
         No realignment before a joint's count is settled; the vote repeats every window."""
-        ahead = 0
-        sk, st, votes, settled = self._sample_k, self._sample_stamp, self._votes, self._settled
-        k = rec.k
-        stamps = rec.stamp.tolist()
-        for i, fresh in enumerate(rec.fresh.tolist()):
-            if not fresh:
-                continue
-            if sk[i] < 0:
-                sk[i] = k
-            else:
-                step = round((stamps[i] - st[i]) / T)
-                if step > 0:
-                    sk[i] += step
-            st[i] = stamps[i]
-            d = sk[i] - k
-            v = votes[i]
-            v[min(max(d, -2), 2) + 2] += 1
-            if sum(v) >= self.VOTE_WINDOW:
-                mode = v.index(max(v)) - 2
-                if mode != 0:
-                    sk[i] -= mode
-                    d -= mode
-                    self.relabelled += 1
-                v[:] = [0] * 5
-                settled[i] = True
-            if d > ahead and settled[i]:
-                ahead = d
+        ahead = _sync_ahead(rec.k, T, rec.fresh, rec.stamp, self._sample_k, self._sample_stamp, self._votes,
+                            self._settled, self._relabels, self.VOTE_WINDOW)
         if ahead:
             self.ahead += 1
         return ahead
@@ -138,3 +120,40 @@ class Reader:
             else:
                 rec.fresh[i] = False
                 rec.stale[i] += 1
+
+
+@compiled
+def _sync_ahead(k, T, fresh, stamps, sk, st, votes, settled, relabels, window):
+    """Reader.sync_ahead's counting, per joint (compiled: it runs every cycle)."""
+    ahead = 0
+    for i in range(fresh.shape[0]):
+        if not fresh[i]:
+            continue
+        if sk[i] < 0:
+            sk[i] = k
+        else:
+            step = round((stamps[i] - st[i]) / T)
+            if step > 0:
+                sk[i] += step
+        st[i] = stamps[i]
+        d = sk[i] - k
+        v = min(max(d, -2), 2) + 2
+        votes[i, v] += 1
+        total = 0
+        best = 0
+        for c in range(5):
+            total += votes[i, c]
+            if votes[i, c] > votes[i, best]:
+                best = c
+        if total >= window:
+            mode = best - 2
+            if mode != 0:
+                sk[i] -= mode
+                d -= mode
+                relabels[0] += 1
+            for c in range(5):
+                votes[i, c] = 0
+            settled[i] = True
+        if d > ahead and settled[i]:
+            ahead = d
+    return ahead

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from .controllers import Controller, Reference
-from .controllers.lean import LeanController
+from .controllers.lean import HAVE_NUMBA, LeanController, njit
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ class Fault:
 
 
 class Safety:
-    def __init__(self, joints: Sequence, cfg, period: float):
+    def __init__(self, joints: Sequence, cfg, period: float, fast: bool = True):
         self.names = [j.name for j in joints]
         lim = [j.limits for j in joints]
         self.tau_max = np.array([l.torque for l in lim])
@@ -80,6 +80,21 @@ class Safety:
         self.ref_clamped = np.zeros(len(joints), dtype=np.int64)
         self.last_tau = np.zeros(len(joints))
         self.faults_seen: list[Fault] = []
+        # the lean path's guards: one compiled test each for the common case (cdr_rt.loop)
+        self.fast = fast and HAVE_NUMBA
+        self._tau_out = np.zeros(len(joints))
+        self._fast_counts = np.zeros((2, len(joints)), dtype=np.int64)
+        if self.fast:
+            self._warm()
+
+    def _warm(self) -> None:
+        """Compile (or load from numba's cache) the guards now, not in the first control cycle."""
+        z = np.zeros(len(self.names))
+        self.state_ok(z, z, Reference(z, z, z))
+        out, st = np.zeros((len(self.names), 2)), np.zeros((len(self.names), 1))
+        _torque_ok(z, out, st, np.zeros(0, dtype=np.int64), np.zeros((0, len(self.names))),
+                   np.zeros((0, len(self.names))), self.tau_fault, self.tau_max, self.dtau_max, False,
+                   z.copy(), z.copy(), np.zeros((2, len(self.names)), dtype=np.int64))
 
     # ------------------------------------------------------------------ latch
     def trip(self, cause: str, joint: int | str | None, detail: str, cycle: int, t: float, **values) -> Fault:
@@ -103,6 +118,30 @@ class Safety:
             self.ref_clamped += hit
             return Reference(q, np.where(hit, 0.0, ref.dq), np.where(hit, 0.0, ref.ddq))
         return ref
+
+    def state_ok(self, q: np.ndarray, qd: np.ndarray, ref: Reference) -> bool:
+        """The common case of clamp_reference + check_state in one compiled test: the reference
+        inside the soft limits, the state inside the hard ones. False: run those two (they clamp,
+        count and diagnose); nothing is changed here either way."""
+        return _state_ok(q, qd, ref.q, self.soft_min, self.soft_max, self.q_min, self.q_max, self.qd_max,
+                         self.e_max)
+
+    def torque_ok(self, ctrl: LeanController, tau: np.ndarray) -> np.ndarray | None:
+        """The common case of check_controller + limit_torque for a lean controller, in one
+        compiled call: every gain inside its bounds, every internal and torque finite and in range;
+        then the clamp and the rate limit, with their counters. None: run those two instead (the
+        controller's state is untouched, so they find and diagnose the same thing)."""
+        b = ctrl.gain_guard
+        n = _torque_ok(tau, ctrl.kernel_out, ctrl.kernel_state, b[0], b[1], b[2], self.tau_fault, self.tau_max,
+                       self.dtau_max, self._rate_limits, self.last_tau, self._tau_out, self._fast_counts)
+        if n < 0:
+            return None
+        if n:
+            c = self._fast_counts
+            self.clamped += c[0]
+            self.rate_limited += c[1]
+            self.clamped_total += int(c[0].sum())
+        return self._tau_out
 
     def check_state(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> None:
         if self.fault is not None:
@@ -204,12 +243,66 @@ class Safety:
             limited = np.minimum(np.maximum(out, lo), hi)
             self.rate_limited += limited != out
             out = limited
-        self.last_tau = out
+        self.last_tau[:] = out              # in place: the compiled guard (torque_ok) writes it too
         return out
 
     def counters(self) -> dict[str, list[int]]:
         return {"torque_clamped": self.clamped.tolist(), "torque_rate_limited": self.rate_limited.tolist(),
                 "reference_clamped": self.ref_clamped.tolist()}
+
+
+@njit(cache=True)
+def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
+    for j in range(q.shape[0]):
+        r = rq[j]
+        if not (soft_min[j] <= r <= soft_max[j]):       # also False for a NaN
+            return False
+        x = q[j]
+        if not (q_min[j] <= x <= q_max[j] and abs(qd[j]) <= qd_max[j] and abs(r - x) <= e_max[j]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _torque_ok(tau, out, st, cols, lo, hi, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
+    """-1: a gain out of bounds, an internal (out) not finite, a torque not finite or beyond the
+    fault ratio (the caller diagnoses; nothing changed). Else: tau clamped and rate-limited into
+    tau_out and last_tau, the clamps and rate limits per joint in counts, their number returned."""
+    n = tau.shape[0]
+    total = 0.0
+    for j in range(n):
+        for c in range(out.shape[1]):
+            total += out[j, c]
+        for g in range(cols.shape[0]):
+            v = st[j, cols[g]]
+            if v < lo[g, j] or v > hi[g, j]:
+                return -1
+        if not abs(tau[j]) <= tau_fault[j]:
+            return -1
+    if not math.isfinite(total):
+        return -1
+    hits = 0
+    for j in range(n):
+        x = tau[j]
+        c0 = 0
+        if x > tau_max[j]:
+            x = tau_max[j]
+            c0 = 1
+        elif x < -tau_max[j]:
+            x = -tau_max[j]
+            c0 = 1
+        c1 = 0
+        if rate:
+            top, bottom = last_tau[j] + dtau_max[j], last_tau[j] - dtau_max[j]
+            if x > top:
+                x, c1 = top, 1
+            elif x < bottom:
+                x, c1 = bottom, 1
+        counts[0, j], counts[1, j] = c0, c1
+        hits += c0 + c1
+        tau_out[j] = x
+        last_tau[j] = x
+    return hits
 
 
 def _plain(v: Any) -> Any:

@@ -13,6 +13,7 @@ from typing import Literal
 import numpy as np
 
 from .controllers.base import Reference
+from .estimators import compiled
 from .schema import Vec, nonneg, positive, spec
 
 
@@ -78,6 +79,8 @@ class Trajectory:
             self._ad = ead[:3, :3]
             self._bd = ead[:3, 3]
         self.reset()
+        if cfg.type == "smooth":
+            self.raw(0.0)      # compile (or load) it now, not in the first control cycle
 
     def reset(self) -> None:
         self._x: np.ndarray | None = None
@@ -89,11 +92,9 @@ class Trajectory:
         c = self.cfg.type
         tt = t + self.phase
         A, w = self.amp, self.w
+        if c == "smooth":     # case 1, every cycle of the default run: one compiled call
+            return _smooth(tt, w, self.off, A, self._aw, self._aww)
         z = np.zeros(self.n)
-        if c == "smooth":
-            wt = w * tt
-            cs, sn = np.cos(wt), np.sin(wt)
-            return self.off + A - A * cs, self._aw * sn, self._aww * cs
         if c == "sine":
             return self.off + A * np.sin(w * tt), A * w * np.cos(w * tt), -A * w * w * np.sin(w * tt)
         if c == "triangle":
@@ -121,3 +122,17 @@ class Trajectory:
             self._x = self._ad @ self._x + np.outer(self._bd, self._r_prev)
         self._r_prev = q
         return Reference(self._x[0].copy(), self._x[1].copy(), self._x[2].copy())
+
+
+@compiled
+def _smooth(tt, w, off, A, aw, aww):
+    """Case 1's reference offset + A (1 - cos w t) and its derivatives (q, dq, ddq)."""
+    n = tt.shape[0]
+    q, dq, ddq = np.empty(n), np.empty(n), np.empty(n)
+    for j in range(n):
+        wt = w[j] * tt[j]
+        cs, sn = np.cos(wt), np.sin(wt)
+        q[j] = off[j] + A[j] - A[j] * cs
+        dq[j] = aw[j] * sn
+        ddq[j] = aww[j] * cs
+    return q, dq, ddq

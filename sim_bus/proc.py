@@ -1,11 +1,13 @@
 """The real-time simulated robot in a child process, so it does not share the control loop's
-interpreter (and GIL). Frames cross a pipe as fixed-size records.
+interpreter (and GIL). Frames cross a pipe as fixed-size records; the child sends each burst of
+its work's frames as one message.
 
 Used by `cdr_sim` with `process: true` in the bus options (the default run files do this).
 """
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import struct
 import threading
@@ -29,27 +31,55 @@ def unpack(b: bytes) -> tuple[int, can.Message]:
     return ch, can.Message(timestamp=ts, arbitration_id=arb, data=data[:dlc], is_extended_id=ext)
 
 
-class _PipeEndpoint:
-    """In the child: an endpoint on one channel whose frames go to the parent."""
+class _Outbox:
+    """In the child: the frames one burst of the world's work produced, on every channel, sent to
+    the parent as one message (a SYNC's TPDOs of all drives: one write and one wake of the
+    parent's reader, not one per frame)."""
 
-    def __init__(self, conn, lock, ch_index: int):
-        self.conn, self.lock, self.ch = conn, lock, ch_index
-        self.receive_own_messages = False
+    def __init__(self, conn):
+        self.conn = conn
+        self.lock = threading.Lock()
+        self.records: list[bytes] = []
 
-    def _push(self, msg: can.Message) -> None:
+    def add(self, record: bytes) -> None:
         with self.lock:
+            self.records.append(record)
+
+    def flush(self) -> None:
+        with self.lock:
+            if not self.records:
+                return
+            payload = b"".join(self.records)
+            self.records.clear()
             try:
-                self.conn.send_bytes(pack(msg, self.ch))
+                self.conn.send_bytes(payload)
             except (OSError, EOFError):
                 pass
 
 
+class _PipeEndpoint:
+    """In the child: an endpoint on one channel whose frames go to the parent."""
+
+    def __init__(self, outbox: _Outbox, ch_index: int):
+        self.outbox, self.ch = outbox, ch_index
+        self.receive_own_messages = False
+
+    def _push(self, msg: can.Message) -> None:
+        self.outbox.add(pack(msg, self.ch))
+
+
 def _child(conn, robot_cfg, case_cfg, period: float, channels: list[str]) -> None:
+    # the child is a real-time process too: no cyclic garbage collection of the start-up's objects
+    # in the middle of a period. (A 0.1 ms switch interval here, as the loop's, made the parent's
+    # reads and writes slower in real time: cycle p50 229 against 76 us, 20 s runs.)
+    gc.collect()
+    gc.freeze()
     sim = SimRobot(robot_cfg, case_cfg, period, realtime=True)
-    lock = threading.Lock()
-    eps = [_PipeEndpoint(conn, lock, i) for i in range(len(channels))]
+    outbox = _Outbox(conn)
+    eps = [_PipeEndpoint(outbox, i) for i in range(len(channels))]
     for ch, ep in zip(channels, eps):
         sim.attach(ch, ep)
+    sim.after_work.append(outbox.flush)
     conn.send_bytes(b"ready")      # first: the world's thread sends frames as soon as it runs
     sim.start()
     tasks: dict[int, PeriodicFrames] = {}
@@ -113,9 +143,10 @@ class SimProcess:
                 b = self.conn.recv_bytes()
             except (EOFError, OSError):
                 break
-            i, msg = unpack(b)
-            for ep in self.endpoints[i]:
-                ep._push(msg)
+            for off in range(0, len(b) - REC.size + 1, REC.size):     # a burst of records
+                i, msg = unpack(b[off:off + REC.size])
+                for ep in self.endpoints[i]:
+                    ep._push(msg)
 
     def attach(self, channel: str, endpoint) -> None:
         self.endpoints[self.channels.index(channel)].append(endpoint)

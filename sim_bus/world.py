@@ -98,6 +98,9 @@ class SimRobot:
         self.control_period = self.period = float(period)
         self.lock = threading.RLock()
         self._kick = threading.Event()              # real time: a frame or a task is waiting
+        # real time: called after each burst of the world's work (sim_bus.proc sends the frames it
+        # produced across the pipe at once, not one write per frame)
+        self.after_work: list[Callable[[], None]] = []
         self._inbox: collections.deque = collections.deque()
         n = robot.n_joints
         self.plant = Plant.from_config(robot.plant, n, self.period,
@@ -424,6 +427,8 @@ class SimRobot:
                     self.behind_max = max(self.behind_max, behind)
                 t_work = time.perf_counter()
                 self.advance_to(now)
+                for fn in self.after_work:
+                    fn()
                 self.work_s += time.perf_counter() - t_work
                 nxt = min(self.next_event_time(), now + self.period)
             wait = nxt - self.now()

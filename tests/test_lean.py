@@ -7,6 +7,7 @@ from cdr_rt.config import load_run
 from cdr_rt.controllers import Measurement, Reference, make_controller
 from cdr_rt.controllers.lean import HAVE_NUMBA, LeanController, lean
 from cdr_rt.estimation import make_estimator
+from cdr_rt.safety import GAIN_BOUNDS, Safety
 from cdr_rt.trajectory import Trajectory
 from sim_bus.plant import Plant
 
@@ -83,3 +84,56 @@ def test_state_writes_reach_the_kernel_and_bounds_are_watched():
     fast.k3hat = np.array([1e3, 1.0])                 # as if a bug pushed it out
     assert fast.gains_out_of_bounds() == ["k3hat"]
     assert fast.adaptive_gain == "k3hat" and fast.label == "proposed"   # the declarations pass through
+
+
+def _guarded_run(launched, fast: bool) -> tuple[np.ndarray, dict, int, tuple]:
+    """3000 lockstep cycles with limits that bind, then a corrupted state."""
+    L = launched("cia402")
+    s = L.loop.safety
+    s.fast = fast
+    # a torque clamp on the shoulder, a rate limit on the elbow and a soft limit the shoulder's
+    # reference runs into (case 1 rises to 40 deg)
+    s.tau_max[0], s._neg_tau_max[0] = 25.0, -25.0
+    s.dtau_max[1], s._rate_limits = 0.02, True
+    s.soft_max[0], s.q_max[0] = np.radians(30.0), np.radians(35.0)
+    L.loop.start()
+    L.loop.begin()
+    taus = []
+    for _ in range(3000):
+        L.loop.cycle()
+        taus.append(L.loop.rec.tau.copy())
+    assert s.fault is None
+    counters, total = s.counters(), s.clamped_total
+    L.loop.ctrl.int_s = np.array([np.nan, 0.0])   # as if a bug had corrupted the law's state
+    L.loop.cycle()
+    f = s.fault
+    assert f is not None
+    L.loop.stop()
+    L.close()
+    return np.array(taus), counters, total, (f.cause, f.detail, f.cycle)
+
+
+def test_the_compiled_safety_guards_clamp_count_and_fault_as_the_numpy_stages(launched):
+    """Safety.state_ok / .torque_ok (the lean path's common case in one compiled call each) and the
+    numpy stages give the same torque every cycle, the same counters, and the same fault."""
+    fast, slow = _guarded_run(launched, True), _guarded_run(launched, False)
+    assert np.array_equal(fast[0], slow[0])
+    c = fast[1]
+    assert c["torque_clamped"][0] > 0 and c["torque_rate_limited"][1] > 0 and c["reference_clamped"][0] > 0, c
+    assert fast[1:] == slow[1:] and fast[3][0] == "nonfinite_internal"
+
+
+def test_the_compiled_torque_guard_leaves_a_gain_out_of_bounds_to_the_diagnosis():
+    run = lockstep_run("cia402")
+    safety = Safety(run.robot.joints, run.safety, 0.001)
+    ctrl = lean(make_controller(run.controller, 0.001), 2)
+    z = np.zeros(2)
+    ctrl.reset(Measurement(z, z, z, z), Reference(z, z, z), z)
+    ctrl.update(Measurement(z, z, z, z, np.zeros(2, dtype=bool)), Reference(z, z, z))
+    tau = ctrl.kernel_out[:, 0].copy()
+    assert safety.torque_ok(ctrl, tau) is not None
+    ctrl.k3hat = np.array([1e3, 1.0])
+    last = safety.last_tau.copy()
+    assert safety.torque_ok(ctrl, tau) is None and np.array_equal(safety.last_tau, last)   # nothing changed
+    safety.check_controller(ctrl, 7, 0.007)
+    assert safety.fault is not None and safety.fault.cause == GAIN_BOUNDS

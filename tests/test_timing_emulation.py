@@ -160,12 +160,12 @@ def test_a_count_that_starts_one_sync_off_is_voted_back(launched):
         loop.cycle()
     # as if the first fresh sample had been the SYNC before's: every later one would be counted a
     # SYNC ahead of its cycle
-    reader._sample_k[:] = [k + 1 for k in reader._sample_k]
+    reader._sample_k[:] += 1
     while loop.k < 3 * reader.VOTE_WINDOW:
         loop.cycle()
     assert reader.relabelled == 2        # one correction per joint
     assert reader.ahead == 0 and loop.stats.skipped == 0
-    assert reader._sample_k == [loop.k - 1] * 2       # the last cycle's samples, counted right
+    assert reader._sample_k.tolist() == [loop.k - 1] * 2       # the last cycle's samples, counted right
 
 
 def test_a_recorded_runs_timing_replays_with_its_reads(tmp_path):

@@ -127,6 +127,18 @@ def _surface(e, ed, eta1, eta2, rho1, rho2, delta, lam1, lam2):
     return sig1, rho1 * pow1 / ae_safe * nz * ed
 
 
+@njit(cache=True)
+def _inputs(inp, q, qd, qdd, tau, hold, rq, rdq, rddq):
+    """The kernels' input rows (IQ..IRDDQ per joint); True if any joint holds its TDE."""
+    held = False
+    for j in range(inp.shape[0]):
+        inp[j, IQ], inp[j, IQD], inp[j, IQDD], inp[j, ITAU] = q[j], qd[j], qdd[j], tau[j]
+        h = 1.0 if hold[j] else 0.0
+        held = held or h > 0.0
+        inp[j, IHOLD], inp[j, IRQ], inp[j, IRDQ], inp[j, IRDDQ] = h, rq[j], rdq[j], rddq[j]
+    return held
+
+
 # ---------------------------------------------------------------- pid_nftsm
 # params after the TDE block:
 #   eta1 eta2 rho1 rho2 delta kp ki kd k1 k2 beta k3min k3max k3mid eps theta varphi lam1 lam2 T
@@ -336,6 +348,16 @@ class LeanController:
         d(self, "_onames", onames)
         d(self, "_T", float(ctrl.period))
         d(self, "_n", n)
+        # the adaptive gains' columns and bounds (with gains_out_of_bounds' tolerance), for the
+        # safety stage's compiled guard (Safety.torque_ok)
+        names = list(type(ctrl).gain_bounds.items())
+        lo, hi = np.full((len(names), n), -np.inf), np.full((len(names), n), np.inf)
+        for g, (_name, (pl, ph)) in enumerate(names):
+            if pl is not None:
+                lo[g] = np.broadcast_to(np.asarray(ctrl.p[pl], dtype=float), (n,)) - 1e-9
+            if ph is not None:
+                hi[g] = np.broadcast_to(np.asarray(ctrl.p[ph], dtype=float), (n,)) + 1e-9
+        d(self, "_bounds", (np.array([cols[name] for name, _ in names], dtype=np.int64), lo, hi))
         views = {name: self._out[:, 1 + i] for i, name in enumerate(onames)}
         d(self, "_internals", MappingProxyType(views))
         if ctrl._ready:
@@ -370,16 +392,9 @@ class LeanController:
         hold = m.hold
         if type(hold) is bool:
             hold = np.full(self._n, hold)
-        # column by column: np.stack's generality cost more than the control law (lockstep profile)
-        inp[:, 0] = m.q
-        inp[:, 1] = m.qd
-        inp[:, 2] = m.qdd
-        inp[:, 3] = m.tau_last
-        inp[:, 4] = hold
-        inp[:, 5] = r.q
-        inp[:, 6] = r.dq
-        inp[:, 7] = r.ddq
-        if self._c.tde is not None and np.any(m.hold):
+        # one compiled copy: column by column, numpy's per-call cost was more than the control law's
+        held = _inputs(inp, m.q, m.qd, m.qdd, m.tau_last, hold, r.q, r.dq, r.ddq)
+        if held and self._c.tde is not None:
             self._c.tde.held += 1
         self._kernel(self._p, self._st, inp, self._out, self._T)
         return self._out[:, 0].copy()
@@ -387,6 +402,20 @@ class LeanController:
     @property
     def internals(self):
         return self._internals
+
+    @property
+    def kernel_out(self) -> np.ndarray:
+        """The kernel's output: torque, then the internals (n, 1 + internals)."""
+        return self._out
+
+    @property
+    def kernel_state(self) -> np.ndarray:
+        return self._st
+
+    @property
+    def gain_guard(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(state columns of the adaptive gains, lower bounds, upper bounds (gains, n))."""
+        return self._bounds
 
     def internals_finite(self) -> bool:
         """Every internal is a column of one output array: one sum tests them all (and the torque)."""
@@ -436,4 +465,5 @@ def warm_up() -> None:
         st = np.zeros((1, TDE_HEAD + 2 + len(snames)))
         p[:, P_DT], p[:, P_DQ] = 1, 1
         kernel(p, st, np.zeros((1, N_IN)), np.zeros((1, 1 + len(onames))), 0.001)
-    _ = math.pi
+    z = np.zeros(1)
+    _inputs(np.zeros((1, N_IN)), z, z, z, z, np.zeros(1, dtype=np.bool_), z, z, z)
