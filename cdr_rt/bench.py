@@ -319,11 +319,11 @@ def bench_cycle(t: Table, quick: bool) -> None:
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median", np.median(host) * 1e6, "us",
               "goal <= 50 us")
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side p99", np.percentile(host, 99) * 1e6, "us")
-        if proto == "cia402":
-            slow, _ = _host_cycle(_run_cfg(run_name, **{"loop.clock": "lockstep", "case.duration": 1e6,
-                                                        "loop.lean": False}), n // 2)
-            t.add("host cycle (lockstep)", "cia402, 2 joints: host side median, numpy path", np.median(slow) * 1e6,
-                  "us", f"lean path {np.median(slow) / np.median(host):.1f}x faster")
+        # the path before the lean one (numpy controllers, the numpy safety stages), in the same run
+        slow, _ = _host_cycle(_run_cfg(run_name, **{"loop.clock": "lockstep", "case.duration": 1e6,
+                                                    "loop.lean": False}), n // 2)
+        t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median, numpy path (loop.lean: false)",
+              np.median(slow) * 1e6, "us", f"lean path {np.median(slow) / np.median(host):.2f}x faster")
         t.add("lockstep CAN loop", f"{proto}: simulated s per wall s", speed, "x", "incl. the simulated drives")
     run = _run_cfg("arm12", **{"loop.clock": "lockstep", "case.duration": 1e6})
     host, speed = _host_cycle(run, n // 4)
@@ -333,26 +333,39 @@ def bench_cycle(t: Table, quick: bool) -> None:
 
 
 def bench_realtime(t: Table, quick: bool) -> None:
-    """The default run on the wall clock: cycle time and overruns (this machine is shared: one run)."""
+    """The default run on the wall clock: cycle time and overruns, the lean path against the numpy
+    path (loop.lean: false, the code before the lean path) and the simulator in a process of its
+    own (paper_2dof_proc), one after the other in this run (this machine is shared: compare these)."""
 
     seconds = 5.0 if quick else 60.0
-    L = launch(_run_cfg("default", **{"case.duration": 1e6}))
-    try:
-        L.loop.run(duration=seconds)
-        st = L.loop.stats
-        cyc = st.hist["cycle"]
-        t.add("real time (default run)", "cycle (read..write) p50", cyc.percentile(50) * 1e6, "us")
-        t.add("real time (default run)", "cycle (read..write) p99", cyc.percentile(99) * 1e6, "us", "goal <= 250 us")
-        t.add("real time (default run)", "wake p99", st.hist["wake"].percentile(99) * 1e6, "us")
-        t.add("real time (default run)", "overruns per minute", st.overruns * 60.0 / seconds, "1/min",
-              f"{st.overruns} in {seconds:g} s; an overrun = a wake after the next SYNC")
-        sims = [s for s in L.sims if hasattr(s, "work_s")]
-        if sims:
-            t.add("real time (default run)", "simulated drives' work per period", sims[0].work_s / seconds * 1e3,
-                  "us", "in the simulator's thread and in reads that catch it up; on hardware: in the drives")
-    finally:
-        L.loop.stop()
-        L.close()
+    variants = (("default run, numpy path", {"loop.lean": False}), ("default run", {}),
+                ("default run, simulator in its own process", {"robot": "../robots/paper_2dof_proc.yaml"}))
+    per_min = {}
+    for label, ov in variants:
+        L = launch(_run_cfg("default", **{"case.duration": 1e6, **ov}))
+        try:
+            L.loop.run(duration=seconds)
+            st = L.loop.stats
+            cyc = st.hist["cycle"]
+            group = f"real time ({label})"
+            t.add(group, "cycle (read..write) p50", cyc.percentile(50) * 1e6, "us")
+            t.add(group, "cycle (read..write) p99", cyc.percentile(99) * 1e6, "us", "goal <= 250 us")
+            t.add(group, "wake p99", st.hist["wake"].percentile(99) * 1e6, "us")
+            per_min[label] = st.overruns * 60.0 / seconds
+            note = f"{st.overruns} in {seconds:g} s; an overrun = a wake after the next SYNC"
+            if label != "default run, numpy path":
+                ratio = per_min["default run, numpy path"] / max(per_min[label], 1e-9)
+                note += f"; the numpy path's / this: {ratio:.2f}"
+            t.add(group, "overruns per minute", per_min[label], "1/min", note)
+            fault = L.loop.safety.fault
+            t.add(group, "faults", float(fault is not None), "count", "" if fault is None else str(fault)[:120])
+            sims = [s for s in L.sims if hasattr(s, "work_s")]
+            if sims:
+                t.add(group, "simulated drives' work per period", sims[0].work_s / seconds * 1e3, "us",
+                      "in the simulator's thread and in reads that catch it up; on hardware: in the drives")
+        finally:
+            L.loop.stop()
+            L.close()
 
 
 def bench_wake(t: Table, quick: bool) -> None:
