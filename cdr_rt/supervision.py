@@ -139,6 +139,7 @@ class BusTap:
         self.drivers = list(io.drivers)
         self.frames = 0
         self.bits = 0
+        self.stamp = 0.0                     # the newest received frame's own timestamp (0: none stamped)
         self.error_frames = 0
         self.error_counts: dict[str, int] = {}
         self.bus_off = False
@@ -165,6 +166,9 @@ class BusTap:
         if not received:
             self.sent[aid] = self.sent.get(aid, 0) + 1
             return
+        ts = msg.timestamp
+        if ts > self.stamp:
+            self.stamp = ts
         if msg.is_error_frame:
             self._error(msg)
             return
@@ -336,7 +340,8 @@ class BusLoad(Monitor):
         self.taps = list(taps)
         self.admitted = admitted                     # bus name -> drivers.busload.BusLoad
         self.cfg = cfg
-        self.windows = [_Window(cfg.load_window_s, period, 2) for _ in self.taps]
+        self.windows = [_Window(cfg.load_window_s, period, 3) for _ in self.taps]
+        self.window_s = cfg.load_window_s
         self.now = [(0.0, 0.0, 0.0)] * len(self.taps)      # frames/s, bits/s, load
         self.peak = [0.0] * len(self.taps)
         self._k = -1
@@ -362,10 +367,17 @@ class BusLoad(Monitor):
         self._k = rec.k
         out = []
         for i, tap in enumerate(self.taps):
-            got = self.windows[i].add(rec.woke, (tap.frames, tap.bits))
+            got = self.windows[i].add(rec.woke, (tap.frames, tap.bits, tap.stamp))
             if got is None:
                 continue
-            span, (frames, bits) = got
+            span, (frames, bits, stamped) = got
+            # The frames came in over `span` of this host's clock, but were on the bus over the span
+            # of their own stamps (the interface's, or the simulated bus's instants): frames that
+            # queued in an adapter, a socket or a simulator catching up arrive together without
+            # having been a burst on the wire (arm12 in real time, 10 min: bus_overload at 81 %
+            # measured on arrival, where 74.5 % is the most its own frames can be).
+            if self.window_s < stamped < 10 * self.window_s:
+                span = max(span, stamped)
             if span <= 0:
                 continue
             bps = bits / span + self._sync_bits(tap)

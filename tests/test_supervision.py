@@ -182,6 +182,39 @@ def test_overload_latches_and_frames_queued_behind_a_stall_are_not_a_burst():
     assert out and out[0][0] == S.BUS_OVERLOAD and out[0][3]["load"] > 0.8
 
 
+def _load_across_a_delivery_stall(stamped: bool) -> tuple[list, float]:
+    """4 frames per ms (54 %) on the wire; for 60 ms none reaches the host (an adapter, a socket or a
+    simulator that holds them), then all 240 at once, while the host checks every ms throughout."""
+    drivers = [make_driver(j, T) for j in lockstep_run("cia402").robot.joints]
+    io = bus_io(drivers, "sim0")
+    tap = S.BusTap(io, 1_000_000)
+    io.taps.append(tap)
+    mon = S.BusLoad([tap], {}, SupervisionConfig(), T)      # limit 0.8
+    held: list[can.Message] = []
+    faults: list = []
+    for k in range(400):
+        t = k * T
+        for _ in range(4):
+            msg = can.Message(arbitration_id=0x001, data=bytes(8), is_extended_id=False,
+                              timestamp=1.7e9 + t if stamped else 0.0)
+            held.append(msg)
+        if not 150 <= k < 210:           # the 60 ms the frames are held
+            for msg in held:
+                io.dispatch(msg, t)
+            held.clear()
+        faults += mon.check(record(k=k, woke=t))
+    return faults, mon.status()["sim0"]["peak_load"]
+
+
+def test_frames_that_queued_before_the_host_are_measured_over_their_own_stamps():
+    """Counted on arrival, the held frames look like a burst once the window no longer spans the
+    hold (81 % here); over the span of their own timestamps the load is what it was on the wire."""
+    faults, peak = _load_across_a_delivery_stall(stamped=True)
+    assert faults == [] and peak == pytest.approx(0.54, rel=0.05)
+    faults, peak = _load_across_a_delivery_stall(stamped=False)      # an interface that does not stamp
+    assert faults and faults[0][0] == S.BUS_OVERLOAD and peak > 0.8
+
+
 # ------------------------------------------------------------------ a second master
 
 def cia_io():

@@ -344,6 +344,7 @@ class LeanController:
         d(self, "_dt", dt)
         d(self, "_dq", dq)
         d(self, "_inp", np.zeros((n, N_IN)))
+        d(self, "_holds", (np.zeros(n, dtype=np.bool_), np.ones(n, dtype=np.bool_)))   # hold=False / True
         d(self, "_out", np.zeros((n, 1 + len(onames))))
         d(self, "_onames", onames)
         d(self, "_T", float(ctrl.period))
@@ -391,7 +392,7 @@ class LeanController:
         inp = self._inp
         hold = m.hold
         if type(hold) is bool:
-            hold = np.full(self._n, hold)
+            hold = self._holds[hold]
         # one compiled copy: column by column, numpy's per-call cost was more than the control law's
         held = _inputs(inp, m.q, m.qd, m.qdd, m.tau_last, hold, r.q, r.dq, r.ddq)
         if held and self._c.tde is not None:
