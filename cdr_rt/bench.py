@@ -338,8 +338,9 @@ def bench_realtime(t: Table, quick: bool) -> None:
     own (paper_2dof_proc), one after the other in this run (this machine is shared: compare these)."""
 
     seconds = 5.0 if quick else 60.0
-    variants = (("default run, numpy path", {"loop.lean": False}), ("default run", {}),
-                ("default run, simulator in its own process", {"robot": "../robots/paper_2dof_proc.yaml"}))
+    variants: list[tuple[str, dict[str, Any]]] = [
+        ("default run, numpy path", {"loop.lean": False}), ("default run", {}),
+        ("default run, simulator in its own process", {"robot": "../robots/paper_2dof_proc.yaml"})]
     per_min = {}
     for label, ov in variants:
         L = launch(_run_cfg("default", **{"case.duration": 1e6, **ov}))
