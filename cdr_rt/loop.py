@@ -380,8 +380,9 @@ class ControlLoop:
         rec.k += 1
 
     def _write(self, tau: np.ndarray) -> None:
+        taus = tau.tolist()
         for io, joints in self._bus_joints:
-            frames = [m for i, d in joints for m in d.command(float(tau[i]))]
+            frames = [m for i, d in joints for m in d.command(taus[i])]
             if not io.send(frames):
                 self.ratelog("send", self.rec.woke, logging.ERROR, "bus %s: send failed: %s", io.name, io.last_error)
             io.sync()

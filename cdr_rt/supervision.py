@@ -224,6 +224,10 @@ class BusTap:
             "error-warning" if self.warning else "error-active"
 
 
+# The rate monitors sample their counters every this many cycles (and the error count on every change).
+SAMPLE_EVERY = 10
+
+
 class _Window:
     """Cumulative counters sampled once per check, so a rate over a time window is one subtraction.
 
@@ -245,7 +249,7 @@ class _Window:
         ring = self.ring
         ring.append((t, tuple(values)))
         t0, v0 = ring[0]
-        while len(ring) > 2 and t - ring[1][0] >= self.window:
+        while len(ring) > 2 and t - ring[1][0] >= self.window * (1 - 1e-9):   # (k T sums round)
             ring.popleft()
             t0, v0 = ring[0]
         span = t - t0
@@ -298,17 +302,26 @@ class BusErrors(Monitor):
         self.cfg = cfg
         self.windows = [_Window(cfg.error_window_s, period, 1) for _ in self.taps]
         self.rate = [0.0] * len(self.taps)
+        self._seen = [-1] * len(self.taps)      # the error-frame count at the last sample
         self._k = -1
 
     def check(self, rec):
         if rec.k < self._k:                  # a reset restarted the loop: a fresh window
             for w in self.windows:
                 w.reset()
+            self._seen = [-1] * len(self.taps)
         self._k = rec.k
         out = []
+        periodic = rec.k % SAMPLE_EVERY == 0
         for i, tap in enumerate(self.taps):
             tap.reopened()
-            got = self.windows[i].add(rec.woke, (tap.error_frames,), partial=True)
+            # The count is sampled when it changes (a limit latches in the cycle of the frame that
+            # crosses it) and every SAMPLE_EVERY cycles: between samples it is constant, so the
+            # increment over the window is exact; only the span (and the rate shown) is rounded up.
+            got = None
+            if periodic or tap.error_frames != self._seen[i]:
+                self._seen[i] = tap.error_frames
+                got = self.windows[i].add(rec.woke, (tap.error_frames,), partial=True)
             if got is not None and got[0] >= self.cfg.error_window_s * (1 - 1e-9):
                 self.rate[i] = got[1][0] / got[0]
             if tap.bus_off:
@@ -345,6 +358,7 @@ class BusLoad(Monitor):
         self.now = [(0.0, 0.0, 0.0)] * len(self.taps)      # frames/s, bits/s, load
         self.peak = [0.0] * len(self.taps)
         self._k = -1
+        self._next = 0                       # the cycle of the next sample
 
     def limit(self, tap: BusTap) -> float:
         if self.cfg.load_fault is not None:
@@ -364,7 +378,13 @@ class BusLoad(Monitor):
         if rec.k < self._k:
             for w in self.windows:
                 w.reset()
+            self._next = 0
         self._k = rec.k
+        # a load over a window of load_window_s (100 ms), judged every SAMPLE_EVERY cycles: a babbling
+        # node is caught as soon, give or take those cycles, at a tenth of the cost per cycle
+        if rec.k < self._next:
+            return []
+        self._next = rec.k + SAMPLE_EVERY
         out = []
         for i, tap in enumerate(self.taps):
             got = self.windows[i].add(rec.woke, (tap.frames, tap.bits, tap.stamp))
