@@ -172,6 +172,18 @@ def test_overrides_are_validated():
     assert r.controller.gains.kp == (50.0, 50.0)
 
 
+def test_a_whole_section_override_replaces_the_section_and_dotted_ones_apply_on_top():
+    """robot: OTHER.yaml (relative to the run file, as in it) replaces the section; it used to be
+    ignored without a word, so a test that swapped the controller this way ran the default one."""
+    r = load_run(CONFIGS / "runs" / "study_case1.yaml", {"controller": "../controllers/wang_nftsm.yaml"})
+    assert r.controller.type == "wang_nftsm"
+    r = load_run(CONFIGS / "runs" / "default.yaml", {"robot": "../robots/paper_2dof_proc.yaml",
+                                                     "robot.buses.sim0.bitrate": 500000})
+    assert r.robot.buses["sim0"].options == {"process": True} and r.robot.buses["sim0"].bitrate == 500000
+    with pytest.raises(ConfigError, match="file not found"):
+        load_run(CONFIGS / "runs" / "default.yaml", {"case": "../cases/no_such_case.yaml"})
+
+
 def test_robot_scalar_override_broadcasts():
     r = load_run(CONFIGS / "runs" / "default.yaml", {"robot.plant.cable.stiffness": 3e4})
     assert r.robot.plant.cable.stiffness == (3e4, 3e4)

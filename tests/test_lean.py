@@ -24,6 +24,7 @@ def test_lean_and_numpy_paths_give_the_same_torques_over_a_whole_case1_run(name)
     the same measurement every period (with the TDE lag a CiA 402 drive needs, and now and then a
     'hold' as across a feedback gap). Every torque and every internal agrees to 1e-12."""
     run = load_run(CONFIGS / "runs" / "study_case1.yaml", {"controller": f"../controllers/{name}.yaml"})
+    assert run.controller.type == name.removesuffix("_robot")
     T, n = run.loop.period, run.n_joints
     ref_ctrl = make_controller(run.controller, T, torque_lag=1)
     fast = lean(make_controller(run.controller, T, torque_lag=1), n)

@@ -419,6 +419,10 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
             top.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
     issues.extend(top.issues)
 
+    # an override of a whole section (robot: OTHER.yaml, or an inline mapping) replaces it; a path
+    # is relative to the run file, as in the file itself
+    data = {**data, **{k: v for k, v in (overrides or {}).items() if k in allowed}}
+
     def resolve(key: str) -> tuple[Any, Any, str, str]:
         """(data, lines, file, prefix) for a section given inline or as a path."""
         v = data.get(key)
