@@ -96,19 +96,34 @@ class BusIO:
         self.unowned += 1
 
     def send(self, msgs: Iterable[can.Message]) -> bool:
-        ok = True
         taps = self.taps
+        many = getattr(self.bus, "send_many", None)     # the simulated bus: one cycle's frames at once
+        if many is not None:
+            msgs = list(msgs)
+            try:
+                many(msgs)
+            except (can.CanError, OSError) as exc:
+                self._send_failed(exc)
+                return False
+            for m in msgs:
+                for tap in taps:
+                    tap(m, False)
+            return True
+        ok = True
         for m in msgs:
             try:
                 self.bus.send(m, timeout=0.0)
                 for tap in taps:
                     tap(m, False)
             except (can.CanError, OSError) as exc:  # ENOBUFS under load, a vanished socketcand server
-                self.send_errors += 1
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                self.broken = not isinstance(exc, can.CanOperationError) or "No buffer" not in str(exc)
+                self._send_failed(exc)
                 ok = False
         return ok
+
+    def _send_failed(self, exc: Exception) -> None:
+        self.send_errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        self.broken = not isinstance(exc, can.CanOperationError) or "No buffer" not in str(exc)
 
     def reopen(self, timeout: float = REOPEN_TIMEOUT) -> None:
         """Replace a bus that vanished (a socketcand server that died) with a fresh connection.

@@ -92,6 +92,18 @@ class SimBus(can.BusABC):
             raise self.send_error
         self.robot.deliver(self.channel, msg, self)
 
+    def send_many(self, msgs: list[can.Message]) -> None:
+        """One cycle's frames at once (drivers.bus_io.BusIO.send): to a robot in another process
+        they cross the pipe as one write, not one per frame (each write wakes the other process)."""
+        many = getattr(self.robot, "deliver_many", None)
+        if many is None or "send" in vars(self):     # in this process, or a send wrapped by fault injection
+            for msg in msgs:
+                self.send(msg)
+            return
+        if self.send_error is not None:
+            raise self.send_error
+        many(self.channel, msgs, self)
+
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can's recv() re-waits for what is left of the timeout on the wall clock after an
         empty wait; in lockstep the timeout is simulated time, spent by one _recv_internal call,

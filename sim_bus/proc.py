@@ -86,9 +86,10 @@ def _child(conn, robot_cfg, case_cfg, period: float, channels: list[str]) -> Non
     try:
         while True:
             b = conn.recv_bytes()
-            if len(b) == REC.size:      # a frame (the only messages of exactly that length)
-                i, msg = unpack(b)
-                sim.deliver(channels[i], msg, eps[i])
+            if len(b) % REC.size == 0:  # frames (no other message is a multiple of a record's size)
+                for off in range(0, len(b), REC.size):
+                    i, msg = unpack(b[off:off + REC.size])
+                    sim.deliver(channels[i], msg, eps[i])
                 continue
             if b == b"stop":
                 break
@@ -157,13 +158,23 @@ class SimProcess:
             eps.remove(endpoint)
 
     def deliver(self, channel: str, msg: can.Message, sender) -> None:
+        self.deliver_many(channel, [msg], sender)
+
+    def deliver_many(self, channel: str, msgs: list[can.Message], sender) -> None:
+        """Frames sent together on `channel`: one pipe write (the child takes a message whose size is
+        a multiple of a record's as that many frames)."""
+        if not msgs:
+            return
         i = self.channels.index(channel)
-        msg.timestamp = time.time()           # frame stamps are seconds since the epoch (python-can's)
-        for ep in self.endpoints[i]:
-            if ep is not sender:
+        now = time.time()                     # frame stamps are seconds since the epoch (python-can's)
+        eps = [ep for ep in self.endpoints[i] if ep is not sender]
+        for msg in msgs:
+            msg.timestamp = now
+            for ep in eps:
                 ep._push(msg)
+        payload = b"".join(pack(msg, i) for msg in msgs)
         with self.lock:
-            self.conn.send_bytes(pack(msg, i))
+            self.conn.send_bytes(payload)
 
     def send_periodic(self, channel: str, msgs: list[can.Message], period: float, sender) -> ProcessPeriodic:
         """A periodic transmit done by the robot's process on its own clock (the native send_periodic
