@@ -97,11 +97,13 @@ class BusIO:
 
     def send(self, msgs: Iterable[can.Message]) -> bool:
         taps = self.taps
-        many = getattr(self.bus, "send_many", None)     # the simulated bus: one cycle's frames at once
+        # a bus class of ours that takes a cycle's frames at once (sim_bus.bus.SimBus.send_many); looked
+        # up on the class, so a wrapper that forwards attributes (a spy, a logger) still sees each send
+        many = getattr(type(self.bus), "send_many", None)
         if many is not None:
             msgs = list(msgs)
             try:
-                many(msgs)
+                many(self.bus, msgs)
             except (can.CanError, OSError) as exc:
                 self._send_failed(exc)
                 return False
