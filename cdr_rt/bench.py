@@ -44,7 +44,7 @@ from .launch import launch
 from .paths import configs as _configs
 from .recorder import Recorder
 from .study import simulate, with_overrides
-from .timing import WallClock
+from .timing import Histogram, WallClock
 from .trajectory import Trajectory
 
 CONFIGS = _configs()
@@ -333,40 +333,55 @@ def bench_cycle(t: Table, quick: bool) -> None:
 
 
 def bench_realtime(t: Table, quick: bool) -> None:
-    """The default run on the wall clock: cycle time and overruns, the lean path against the numpy
-    path (loop.lean: false, the code before the lean path) and the simulator in a process of its
-    own (paper_2dof_proc), one after the other in this run (this machine is shared: compare these)."""
+    """The default run on the wall clock: cycle time and overruns of the lean path, the numpy path
+    (loop.lean: false, the code before the lean path) and the simulator in a process of its own
+    (paper_2dof_proc). Interleaved: ROUNDS turns of each in turn, so that the three see the same
+    minutes of this shared machine (its wake latency changes from one minute to the next, and one
+    run after the other compared those minutes, not the code: 0.66x to 12x in two bench runs)."""
 
-    seconds = 5.0 if quick else 60.0
+    rounds, seconds = (1, 5.0) if quick else (6, 10.0)
     variants: list[tuple[str, dict[str, Any]]] = [
         ("default run, numpy path", {"loop.lean": False}), ("default run", {}),
         ("default run, simulator in its own process", {"robot": "../robots/paper_2dof_proc.yaml"})]
-    per_min = {}
-    for label, ov in variants:
-        L = launch(_run_cfg("default", **{"case.duration": 1e6, **ov}))
-        try:
-            L.loop.run(duration=seconds)
-            st = L.loop.stats
-            cyc = st.hist["cycle"]
-            group = f"real time ({label})"
-            t.add(group, "cycle (read..write) p50", cyc.percentile(50) * 1e6, "us")
-            t.add(group, "cycle (read..write) p99", cyc.percentile(99) * 1e6, "us", "goal <= 250 us")
-            t.add(group, "wake p99", st.hist["wake"].percentile(99) * 1e6, "us")
-            per_min[label] = st.overruns * 60.0 / seconds
-            note = f"{st.overruns} in {seconds:g} s; an overrun = a wake after the next SYNC"
-            if label != "default run, numpy path":
-                ratio = per_min["default run, numpy path"] / max(per_min[label], 1e-9)
-                note += f"; the numpy path's / this: {ratio:.2f}"
-            t.add(group, "overruns per minute", per_min[label], "1/min", note)
-            fault = L.loop.safety.fault
-            t.add(group, "faults", float(fault is not None), "count", "" if fault is None else str(fault)[:120])
-            sims = [s for s in L.sims if hasattr(s, "work_s")]
-            if sims:
-                t.add(group, "simulated drives' work per period", sims[0].work_s / seconds * 1e3, "us",
-                      "in the simulator's thread and in reads that catch it up; on hardware: in the drives")
-        finally:
-            L.loop.stop()
-            L.close()
+    agg: dict[str, dict[str, Any]] = {
+        label: {"hist": {p: Histogram(p) for p in ("cycle", "wake")}, "overruns": 0, "faults": [], "work": 0.0,
+                "has_work": False} for label, _ in variants}
+    for _ in range(rounds):
+        for label, ov in variants:
+            a = agg[label]
+            L = launch(_run_cfg("default", **{"case.duration": 1e6, **ov}))
+            try:
+                L.loop.run(duration=seconds)
+                st = L.loop.stats
+                for name, h in a["hist"].items():
+                    h.merge(st.hist[name])
+                a["overruns"] += st.overruns
+                if L.loop.safety.fault is not None:
+                    a["faults"].append(str(L.loop.safety.fault)[:100])
+                sims = [s for s in L.sims if hasattr(s, "work_s")]
+                if sims:
+                    a["has_work"] = True
+                    a["work"] += sims[0].work_s
+            finally:
+                L.loop.stop()
+                L.close()
+    total = rounds * seconds
+    per_min = {label: a["overruns"] * 60.0 / total for label, a in agg.items()}
+    for label, a in agg.items():
+        group = f"real time ({label})"
+        cyc, wake = a["hist"]["cycle"], a["hist"]["wake"]
+        t.add(group, "cycle (read..write) p50", cyc.percentile(50) * 1e6, "us",
+              f"{rounds} x {seconds:g} s, interleaved")
+        t.add(group, "cycle (read..write) p99", cyc.percentile(99) * 1e6, "us", "goal <= 250 us")
+        t.add(group, "wake p99", wake.percentile(99) * 1e6, "us")
+        note = f"{a['overruns']} in {total:g} s; an overrun = a wake after the next SYNC"
+        if label != "default run, numpy path":
+            note += f"; the numpy path's / this: {per_min['default run, numpy path'] / max(per_min[label], 1e-9):.2f}"
+        t.add(group, "overruns per minute", per_min[label], "1/min", note)
+        t.add(group, "faults", float(len(a["faults"])), "count", "; ".join(a["faults"]))
+        if a["has_work"]:
+            t.add(group, "simulated drives' work per period", a["work"] / total * 1e3, "us",
+                  "in the simulator's thread and in reads that catch it up; on hardware: in the drives")
 
 
 def bench_wake(t: Table, quick: bool) -> None:

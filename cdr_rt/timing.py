@@ -126,6 +126,13 @@ class Histogram:
         self.n = 0
         self.total = 0.0
 
+    def merge(self, other: Histogram) -> None:
+        """Add another histogram's samples (the same bins): runs taken in turns, read as one."""
+        self.counts += other.counts
+        self.n += other.n
+        self.total += other.total
+        self.max = max(self.max, other.max)
+
 
 PHASES = ("wake", "read", "compute", "write", "cycle")
 

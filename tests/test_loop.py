@@ -18,7 +18,7 @@ from cdr_rt.launch import launch
 from cdr_rt.loop import RateLimitedLog
 from cdr_rt.margin import study_equivalent
 from cdr_rt.reactions import Hold
-from cdr_rt.timing import apply_rt_settings, restore_rt_settings
+from cdr_rt.timing import Histogram, apply_rt_settings, restore_rt_settings
 from drivers import cia402 as C
 from drivers import mit as M
 from drivers import odrive as O
@@ -462,3 +462,21 @@ def test_reopen_of_a_server_that_never_answers_is_bounded():
     srv.close()
     for conn, _ in accepted:
         conn.close()                             # the abandoned client thread ends with an error
+
+
+def test_histograms_merged_read_as_one_taken_over_both_runs():
+    """Runs taken in turns (the bench's interleaved real-time comparison) are judged as one."""
+    rng = np.random.default_rng(1)
+    a, b = rng.lognormal(-9, 0.5, 5000), rng.lognormal(-7, 0.3, 3000)
+    ha, hb, hall = Histogram("a"), Histogram("b"), Histogram("all")
+    for x in a:
+        ha.add(float(x))
+    for x in b:
+        hb.add(float(x))
+    for x in np.concatenate((a, b)):
+        hall.add(float(x))
+    ha.merge(hb)
+    assert ha.n == 8000 and ha.max == hall.max and np.array_equal(ha.counts, hall.counts)
+    for p in (50, 99, 99.9):
+        assert ha.percentile(p) == hall.percentile(p)
+    assert ha.percentile(99) > Histogram.LO * 10 and abs(ha.total - hall.total) < 1e-12
