@@ -344,8 +344,8 @@ def bench_realtime(t: Table, quick: bool) -> None:
         ("default run, numpy path", {"loop.lean": False}), ("default run", {}),
         ("default run, simulator in its own process", {"robot": "../robots/paper_2dof_proc.yaml"})]
     agg: dict[str, dict[str, Any]] = {
-        label: {"hist": {p: Histogram(p) for p in ("cycle", "wake")}, "overruns": 0, "faults": [], "work": 0.0,
-                "has_work": False} for label, _ in variants}
+        label: {"hist": {p: Histogram(p) for p in ("cycle", "wake")}, "overruns": 0, "faults": [], "work": None}
+        for label, _ in variants}
     for _ in range(rounds):
         for label, ov in variants:
             a = agg[label]
@@ -359,9 +359,8 @@ def bench_realtime(t: Table, quick: bool) -> None:
                 if L.loop.safety.fault is not None:
                     a["faults"].append(str(L.loop.safety.fault)[:100])
                 sims = [s for s in L.sims if hasattr(s, "work_s")]
-                if sims:
-                    a["has_work"] = True
-                    a["work"] += sims[0].work_s
+                if sims:                      # an in-process simulator (a SimProcess's works elsewhere)
+                    a["work"] = (a["work"] or 0.0) + sims[0].work_s
             finally:
                 L.loop.stop()
                 L.close()
@@ -379,7 +378,7 @@ def bench_realtime(t: Table, quick: bool) -> None:
             note += f"; the numpy path's / this: {per_min['default run, numpy path'] / max(per_min[label], 1e-9):.2f}"
         t.add(group, "overruns per minute", per_min[label], "1/min", note)
         t.add(group, "faults", float(len(a["faults"])), "count", "; ".join(a["faults"]))
-        if a["has_work"]:
+        if a["work"] is not None:
             t.add(group, "simulated drives' work per period", a["work"] / total * 1e3, "us",
                   "in the simulator's thread and in reads that catch it up; on hardware: in the drives")
 

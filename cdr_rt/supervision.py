@@ -354,7 +354,6 @@ class BusLoad(Monitor):
         self.admitted = admitted                     # bus name -> drivers.busload.BusLoad
         self.cfg = cfg
         self.windows = [_Window(cfg.load_window_s, period, 3) for _ in self.taps]
-        self.window_s = cfg.load_window_s
         self.now = [(0.0, 0.0, 0.0)] * len(self.taps)      # frames/s, bits/s, load
         self.peak = [0.0] * len(self.taps)
         self._k = -1
@@ -396,7 +395,7 @@ class BusLoad(Monitor):
             # queued in an adapter, a socket or a simulator catching up arrive together without
             # having been a burst on the wire (arm12 in real time, 10 min: bus_overload at 81 %
             # measured on arrival, where 74.5 % is the most its own frames can be).
-            if self.window_s < stamped < 10 * self.window_s:
+            if self.cfg.load_window_s < stamped < 10 * self.cfg.load_window_s:
                 span = max(span, stamped)
             if span <= 0:
                 continue

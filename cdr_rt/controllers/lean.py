@@ -351,14 +351,14 @@ class LeanController:
         d(self, "_n", n)
         # the adaptive gains' columns and bounds (with gains_out_of_bounds' tolerance), for the
         # safety stage's compiled guard (Safety.torque_ok)
-        names = list(type(ctrl).gain_bounds.items())
-        lo, hi = np.full((len(names), n), -np.inf), np.full((len(names), n), np.inf)
-        for g, (_name, (pl, ph)) in enumerate(names):
+        bounds = type(ctrl).gain_bounds
+        lo, hi = np.full((len(bounds), n), -np.inf), np.full((len(bounds), n), np.inf)
+        for g, (pl, ph) in enumerate(bounds.values()):
             if pl is not None:
                 lo[g] = np.broadcast_to(np.asarray(ctrl.p[pl], dtype=float), (n,)) - 1e-9
             if ph is not None:
                 hi[g] = np.broadcast_to(np.asarray(ctrl.p[ph], dtype=float), (n,)) + 1e-9
-        d(self, "_bounds", (np.array([cols[name] for name, _ in names], dtype=np.int64), lo, hi))
+        d(self, "_bounds", (np.array([cols[name] for name in bounds], dtype=np.int64), lo, hi))
         views = {name: self._out[:, 1 + i] for i, name in enumerate(onames)}
         d(self, "_internals", MappingProxyType(views))
         if ctrl._ready:
@@ -423,14 +423,10 @@ class LeanController:
         return math.isfinite(float(self._out.sum()))
 
     def gains_out_of_bounds(self) -> list[str]:
-        bad = []
-        for name, (lo, hi) in type(self._c).gain_bounds.items():
-            g = self._st[:, self._cols[name]]
-            tol = 1e-9
-            if (lo is not None and (g < self._c.p[lo] - tol).any()) or \
-                    (hi is not None and (g > self._c.p[hi] + tol).any()):
-                bad.append(name)
-        return bad
+        """The same bounds as the compiled guard's (gain_guard)."""
+        cols, lo, hi = self._bounds
+        return [name for g, name in enumerate(type(self._c).gain_bounds)
+                if ((self._st[:, cols[g]] < lo[g]) | (self._st[:, cols[g]] > hi[g])).any()]
 
     # ---- everything else is the numpy controller's
     def __getattr__(self, name: str) -> Any:
