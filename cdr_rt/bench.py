@@ -340,16 +340,18 @@ def bench_realtime(t: Table, quick: bool) -> None:
     run after the other compared those minutes, not the code: 0.66x to 12x in two bench runs)."""
 
     rounds, seconds = (1, 5.0) if quick else (6, 10.0)
-    variants: list[tuple[str, dict[str, Any]]] = [
-        ("default run, numpy path", {"loop.lean": False}), ("default run", {}),
-        ("default run, simulator in its own process", {"robot": "../robots/paper_2dof_proc.yaml"})]
+    variants: list[tuple[str, str, dict[str, Any]]] = [
+        ("default run, numpy path", "default", {"loop.lean": False}), ("default run", "default", {}),
+        ("default run, simulator in its own process", "default", {"robot": "../robots/paper_2dof_proc.yaml"}),
+        ("arm12 run (12 joints, 4 buses)", "arm12", {})]
     agg: dict[str, dict[str, Any]] = {
-        label: {"hist": {p: Histogram(p) for p in ("cycle", "wake")}, "overruns": 0, "faults": [], "work": None}
-        for label, _ in variants}
+        label: {"hist": {p: Histogram(p) for p in ("cycle", "host_cycle", "wake")}, "overruns": 0, "faults": [],
+                "work": None}
+        for label, _, _ in variants}
     for _ in range(rounds):
-        for label, ov in variants:
+        for label, name, ov in variants:
             a = agg[label]
-            L = launch(_run_cfg("default", **{"case.duration": 1e6, **ov}))
+            L = launch(_run_cfg(name, **{"case.duration": 1e6, **ov}))
             try:
                 L.loop.run(duration=seconds)
                 st = L.loop.stats
@@ -365,16 +367,22 @@ def bench_realtime(t: Table, quick: bool) -> None:
                 L.loop.stop()
                 L.close()
     total = rounds * seconds
+    name_of = {label: name for label, name, _ in variants}
     per_min = {label: a["overruns"] * 60.0 / total for label, a in agg.items()}
     for label, a in agg.items():
         group = f"real time ({label})"
-        cyc, wake = a["hist"]["cycle"], a["hist"]["wake"]
+        cyc, host, wake = a["hist"]["cycle"], a["hist"]["host_cycle"], a["hist"]["wake"]
         t.add(group, "cycle (read..write) p50", cyc.percentile(50) * 1e6, "us",
               f"{rounds} x {seconds:g} s, interleaved")
-        t.add(group, "cycle (read..write) p99", cyc.percentile(99) * 1e6, "us", "goal <= 250 us")
+        t.add(group, "cycle (read..write) p99", cyc.percentile(99) * 1e6, "us",
+              "incl. the in-process simulator's work done in the loop's reads")
+        t.add(group, "host side of the cycle p50", host.percentile(50) * 1e6, "us",
+              "the cycle without the simulated robot's work (what a robot PC spends)")
+        t.add(group, "host side of the cycle p99", host.percentile(99) * 1e6, "us",
+              "goal <= 250 us" if name_of[label] == "default" else "")
         t.add(group, "wake p99", wake.percentile(99) * 1e6, "us")
         note = f"{a['overruns']} in {total:g} s; an overrun = a wake after the next SYNC"
-        if label != "default run, numpy path":
+        if name_of[label] == "default" and label != "default run, numpy path":
             note += f"; the numpy path's / this: {per_min['default run, numpy path'] / max(per_min[label], 1e-9):.2f}"
         t.add(group, "overruns per minute", per_min[label], "1/min", note)
         t.add(group, "faults", float(len(a["faults"])), "count", "; ".join(a["faults"]))

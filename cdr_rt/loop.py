@@ -133,6 +133,10 @@ class ControlLoop:
         self._pending_reference: ReferenceSource | None = None
         self._nan = np.full(self.n, np.nan)
         self.ios = list(buses.values())
+        # simulated robots that do work in this thread when it reads (sim_bus's in-process pump):
+        # that work is the drives' and the plant's, not the host's, and the statistics keep it apart
+        sims = (getattr(io.bus, "simulator", None) for io in self.ios)
+        self._sims = list({id(s): s for s in sims if s is not None and hasattr(s, "pumped_s")}.values())
         # supervisors beyond the drivers' own: each has check(rec) -> [(cause, joint, detail, values)]
         # and status() -> dict (cdr_rt.supervision)
         self.monitors: list[Monitor] = []
@@ -319,6 +323,8 @@ class ControlLoop:
             self._serve_requests()
         rec = self.rec
         self.pacer.wait(rec)                                       # wait
+        sims = self._sims
+        sim0 = sum(s.pumped_s for s in sims) if sims else 0.0
         t_read = time.perf_counter()
         # wait (bounded) for feedback where it may be just about due: read_offset after a SYNC, or a
         # drive's own timer (ODrive) whose phase may sit at the deadline, where without a wait every
@@ -376,6 +382,7 @@ class ControlLoop:
         t_end = time.perf_counter()
         rec.read_s, rec.compute_s, rec.write_s, rec.cycle_s = t_est - t_read, t_write - t_est, t_end - t_write, \
             t_end - t_read
+        rec.sim_s = sum(s.pumped_s for s in sims) - sim0 if sims else 0.0
         self._record(rec)                                          # record
         rec.k += 1
 
@@ -491,6 +498,8 @@ class ControlLoop:
         st.hist["compute"].add(rec.compute_s)
         st.hist["write"].add(rec.write_s)
         st.hist["cycle"].add(rec.cycle_s)
+        st.hist["sim"].add(rec.sim_s)
+        st.hist["host_cycle"].add(rec.cycle_s - rec.sim_s)
         st.cycles += 1
         e = rec.ref.q - rec.q
         if self._state is LoopState.RUNNING:

@@ -46,3 +46,4 @@ class CycleRecord:
         self.tau = np.zeros(n)                  # what the safety stage let through (sent)
         # timing of the stages [s], for the histograms and telemetry
         self.read_s = self.compute_s = self.write_s = self.cycle_s = 0.0
+        self.sim_s = 0.0                        # the simulated robot's work in this thread (sim_bus)

@@ -134,7 +134,9 @@ class Histogram:
         self.max = max(self.max, other.max)
 
 
-PHASES = ("wake", "read", "compute", "write", "cycle")
+# sim: the simulated robot's own work done in the loop's thread during the cycle (an in-process
+# simulator's reader pump, sim_bus); host_cycle: the cycle without it, what a robot PC spends
+PHASES = ("wake", "read", "compute", "write", "cycle", "sim", "host_cycle")
 
 
 class LoopStats:

@@ -50,6 +50,8 @@ class SimCyclicTask(CyclicSendTaskABC):
 
 
 class SimBus(can.BusABC):
+    pumps = True       # its reads catch the world up (sim_bus.world.SimRobot.defer)
+
     def __init__(self, channel: Any = None, can_filters=None, receive_own_messages: bool = False,
                  config: str | None = None, realtime: bool = False, **kwargs):
         if channel is None:
@@ -60,6 +62,7 @@ class SimBus(can.BusABC):
         self.receive_own_messages = receive_own_messages
         self._rx: collections.deque = collections.deque()
         self._cv = threading.Condition()
+        self._waiting = 0                # readers in a wait on _cv (a push notifies only then)
         self._owned = None
         robot = world.lookup(self.channel) or SimProcess.lookup(self.channel)
         if robot is None:
@@ -80,12 +83,26 @@ class SimBus(can.BusABC):
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
     def _push(self, msg: can.Message) -> None:
+        # No lock on the way in (a deque's ends are thread-safe), and a notify only with a reader
+        # waiting: a reader counts itself in _waiting before it looks at the queue, so a frame
+        # appended after its look finds it counted.
+        rx = self._rx
+        if len(rx) >= 100_000:               # a reader that stopped reading: drop oldest, count it
+            rx.popleft()
+            self.rx_dropped += 1
+        rx.append(msg)
+        if self._waiting:
+            with self._cv:
+                self._cv.notify()
+
+    def _wait(self, timeout: float | None) -> None:
         with self._cv:
-            if len(self._rx) >= 100_000:     # a reader that stopped reading: drop oldest, count it
-                self._rx.popleft()
-                self.rx_dropped += 1
-            self._rx.append(msg)
-            self._cv.notify()
+            self._waiting += 1
+            try:
+                if not self._rx:
+                    self._cv.wait(timeout)
+            finally:
+                self._waiting -= 1
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.send_error is not None:     # fault injection: an interface gone bus-off / down
@@ -147,13 +164,9 @@ class SimBus(can.BusABC):
                 if left <= 0:
                     break
                 nxt = robot.host_time(robot.next_event_time()) - time.monotonic()
-                with self._cv:
-                    if not rx:
-                        self._cv.wait(max(min(left, nxt, 0.05), 0.0))
+                self._wait(max(min(left, nxt, 0.05), 0.0))
         elif timeout != 0:
-            with self._cv:
-                if not rx:
-                    self._cv.wait(timeout)
+            self._wait(timeout)
         if rx:
             return rx.popleft(), False
         return None, False
@@ -167,6 +180,12 @@ class SimBus(can.BusABC):
         if isinstance(self.robot, SimProcess):     # the robot's own process sends them on its clock
             return self.robot.send_periodic(self.channel, msgs, period, self)
         return SimCyclicTask(self, msgs, period, duration)
+
+    @property
+    def simulator(self) -> Any:
+        """The simulated robot behind the channel (cdr_rt.loop keeps its work in this process,
+        `pumped_s`, apart from the host's)."""
+        return self.robot
 
     def pending(self) -> int:
         return len(self._rx)

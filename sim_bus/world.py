@@ -24,10 +24,11 @@ import copy
 import heapq
 import itertools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import can
 import numpy as np
@@ -82,6 +83,15 @@ class PeriodicFrames:
 
     def stop(self) -> None:
         self.stopped = True
+
+
+class _HostFrame:
+    """An event: a frame from a node other than the drives reaches the bus."""
+
+    __slots__ = ("channel", "msg", "sender")
+
+    def __init__(self, world: SimRobot, channel: str, msg: can.Message, sender: Any):
+        self.channel, self.msg, self.sender = channel, msg, sender
 
 
 class SimRobot:
@@ -142,7 +152,19 @@ class SimRobot:
         self._epoch = time.time() - time.monotonic()  # frame stamps: seconds since the epoch, as python-can's
         self.overruns = 0
         self.behind_max = 0.0
+        # Real time: while a reader pumps (SimBus.recv in this process), the world's thread runs
+        # `defer` behind the events' instants, as a backstop for when nobody reads. Otherwise the
+        # thread and the reader take turns at the same work under one interpreter lock: the loop
+        # then waits for the thread's SYNC work right when it wakes to read (measured with 12
+        # joints: 15-33x the lockstep RMS, RPDO timeouts, against lockstep's RMS with the turns
+        # left to the reader). Physics is unaffected (events are handled at their own instants).
+        # Only where every endpoint pumps: one that does not (a socketcand client, the pipe to
+        # another process) would get its frames late (_endpoints_changed).
+        self.defer = 3.0 * self.period
+        self._pumped = -math.inf
+        self._readers_pump = True
         self.work_s = 0.0                             # simulator work, apart from the host's
+        self.pumped_s = 0.0                           # the part of it done in readers' threads (pump)
         self._sample_twins()
         for tw in self.twins:
             tw.on_period(self.t, tw.q, tw.qd)
@@ -242,8 +264,7 @@ class SimRobot:
             if self.host_delay <= 0.0:       # on the bus at the present instant: handled at once
                 self._bus_frame(channel, copy, sender, self.t)
             else:
-                self._at(self.t + self.host_delay,
-                         lambda t_, m=copy, s=sender: self._bus_frame(channel, m, s, t_))  # type: ignore[misc]
+                self._at(self.t + self.host_delay, _HostFrame(self, channel, copy, sender))  # type: ignore[arg-type]
 
     def _take_inbox(self) -> None:
         inbox = self._inbox
@@ -251,12 +272,33 @@ class SimRobot:
             t, channel, msg, sender = inbox.popleft()
             # the world may have run past the instant the host stamped (it was working): the frame
             # is on the bus at the world's present instead, never in its past
-            self._at(max(t, self.t),
-                     lambda t_, c=channel, m=msg, s=sender: self._bus_frame(c, m, s, t_))  # type: ignore[misc]
+            self._at(max(t, self.t), _HostFrame(self, channel, msg, sender))  # type: ignore[arg-type]
 
-    def _bus_frame(self, channel: str, msg: can.Message, sender, t: float) -> None:
+    def _passive(self, ev: _HostFrame) -> bool:
+        """Does a host frame leave the plant alone at its instant: no drive samples its encoder or
+        changes its torque for it (a synchronous RPDO waits for the next SYNC)? Then the world need
+        not integrate up to it: the plant is integrated later, in one piece, under the same torques.
+        In real time this saves one integration per host frame (12 a period for 12 joints)."""
+        return not self.frame_hooks and all(tw.passive(ev.msg) for tw in self.twins_on[ev.channel])
+
+    def _event(self, te: float, fn: Callable[[float], None]) -> None:
+        """Run one event of the heap at its instant te, the plant integrated up to it first unless
+        the event is a passive host frame (above)."""
+        if type(fn) is _HostFrame:
+            ev = cast(_HostFrame, fn)
+            if self._passive(ev):
+                self._bus_frame(ev.channel, ev.msg, ev.sender, max(te, self.t), sample=False)
+            else:
+                self._integrate_to(max(te, self.t))
+                self._bus_frame(ev.channel, ev.msg, ev.sender, self.t)
+            return
+        self._integrate_to(max(te, self.t))
+        fn(self.t)
+
+    def _bus_frame(self, channel: str, msg: can.Message, sender, t: float, sample: bool = True) -> None:
         """A frame from a node other than the drives is on the bus at world time t (the plant is
-        there already). The frame hooks (a bus spy, fault injection) see every frame on the bus."""
+        there already, unless `sample` is False: no drive looks at it for this frame). The frame
+        hooks (a bus spy, fault injection) see every frame on the bus."""
         msg.timestamp = self.stamp(t)
         for hook in self.frame_hooks:
             hooked = hook(channel, msg)
@@ -267,16 +309,29 @@ class SimRobot:
             if ep is not sender or ep.receive_own_messages:
                 ep._push(msg)
         if self.twins_on[channel]:
-            self._sample_twins()
+            if sample:
+                self._sample_twins()
             for tw in self.twins_on[channel]:
                 tw.on_frame(msg, t)
 
     def send_periodic(self, channel: str, msgs: list[can.Message], period: float, sender,
                       duration: float | None = None, start: float | None = None) -> PeriodicFrames:
         """Native periodic transmission on the world's clock; the first frame goes out at `start`
-        (world time), or now."""
+        (world time), or now.
+
+        Without a start, a task with the period of one already running (the SYNC of each of a
+        robot's buses, started one after the other) joins that task's grid at its next instant:
+        all buses' SYNCs then go out together, as from one adapter's timer, and the world
+        integrates the plant once per period for them instead of once per bus (in real time each
+        distinct instant is an integration of the whole robot)."""
         with self.lock:
-            start = max(self.now() if start is None else start, self.t)
+            if start is None:
+                start = self.now()
+                for task in self.periodic:
+                    if not task.stopped and abs(task.period - period) < 1e-12 and task.end_time is None:
+                        start = task.time_of(max(0, math.ceil((start - task.start_time) / period - 1e-9)))
+                        break
+            start = max(start, self.t)
             task = PeriodicFrames(self, channel, msgs, period, start, sender, duration)
             self.periodic.append(task)
             self._at(start, task.fire)
@@ -290,11 +345,13 @@ class SimRobot:
                     f"simulated robot {self.robot.name!r} has no channel {channel!r} "
                     f"(has: {', '.join(self.endpoints)})")
             self.endpoints[channel].append(endpoint)
+            self._endpoints_changed()
 
     def detach(self, channel: str, endpoint) -> None:
         with self.lock:
             if endpoint in self.endpoints.get(channel, []):
                 self.endpoints[channel].remove(endpoint)
+                self._endpoints_changed()
             for task in self.periodic:
                 if task.sender is endpoint:
                     task.stop()
@@ -305,9 +362,8 @@ class SimRobot:
         if self._meas_t != self.t:
             self._meas = self.plant.measure()[0].copy()
             self._meas_t = self.t
-            qd = self.plant.qd[0]
-            for i, tw in enumerate(self.twins):
-                tw.q, tw.qd = float(self._meas[i]), float(qd[i])
+            for tw, q, qd in zip(self.twins, self._meas.tolist(), self.plant.qd[0].tolist(), strict=True):
+                tw.q, tw.qd = q, qd
 
     def _own_timer(self, tw, period: float, t: float) -> None:
         """A drive's timer on its own crystal: at t, then every `period` of world time."""
@@ -332,6 +388,8 @@ class SimRobot:
             return
         tau = np.array([tw.joint_torque() for tw in self.twins])
         self.plant.apply(tau)
+        # the drives' torques, and so their brakes, do not change within one call
+        held = self._held_joints() if self.brakes else ()
         while dt > 1e-12:
             # at most one control period per call, so the brakes act between calls
             step = min(dt, self.period)
@@ -341,22 +399,30 @@ class SimRobot:
                 self.plant.advance_by(step)
             self.t += step
             dt = t - self.t
-            if self.brakes:
-                self._apply_brakes()
+            if held:
+                self._apply_brakes(held)
         self.t = t
         self.plant.t = t
 
-    def _apply_brakes(self) -> None:
-        """A motor-side holding brake per joint, engaged while its drive produces no torque."""
-        n = self.plant.n
+    def _held_joints(self) -> list[int]:
+        """A motor-side holding brake per joint, engaged while its drive produces no torque: the
+        joints held now (a brake released forgets its hold position)."""
+        held = []
         for i, tw in enumerate(self.twins):
             if tw.torque_enabled:
                 self._hold[i] = None
-                continue
+            else:
+                held.append(i)
+        return held
+
+    def _apply_brakes(self, held: list[int]) -> None:
+        n = self.plant.n
+        x = self.plant.x
+        for i in held:
             if self._hold[i] is None:
-                self._hold[i] = float(self.plant.x[0, i])
-            self.plant.x[0, i] = self._hold[i]
-            self.plant.x[0, n + i] = 0.0
+                self._hold[i] = float(x[0, i])
+            x[0, i] = self._hold[i]
+            x[0, n + i] = 0.0
 
     def advance_to(self, t: float) -> None:
         """Process every event up to world time t in order, integrating the plant between them."""
@@ -365,8 +431,7 @@ class SimRobot:
             events = self._events
             while events and events[0][0] <= t + 1e-12:
                 te, _, fn = heapq.heappop(events)
-                self._integrate_to(max(te, self.t))
-                fn(self.t)
+                self._event(te, fn)
             if not self.realtime:
                 self._integrate_to(t)
             # real time: the plant stays at the last event's instant. Nothing samples it between
@@ -381,8 +446,7 @@ class SimRobot:
             events = self._events
             while not done() and events and events[0][0] <= t_limit + 1e-12:
                 te, _, fn = heapq.heappop(events)
-                self._integrate_to(max(te, self.t))
-                fn(self.t)
+                self._event(te, fn)
             if not done():
                 self._integrate_to(t_limit)
 
@@ -396,7 +460,10 @@ class SimRobot:
             try:
                 t_work = time.perf_counter()
                 self.advance_to(self.now())
-                self.work_s += time.perf_counter() - t_work
+                done = time.perf_counter() - t_work
+                self.work_s += done
+                self.pumped_s += done
+                self._pumped = time.monotonic()
             finally:
                 self.lock.release()
 
@@ -431,9 +498,22 @@ class SimRobot:
                     fn()
                 self.work_s += time.perf_counter() - t_work
                 nxt = min(self.next_event_time(), now + self.period)
-            wait = nxt - self.now()
+            wait = self._thread_wait(nxt)
             if wait > 0:
                 kick.wait(wait)
+
+    def _thread_wait(self, nxt: float) -> float:
+        """How long the world's thread sleeps before its next turn at world time nxt: `defer`
+        longer while a reader pumps (the work is done in the reader's thread, when it looks)."""
+        wait = nxt - self.now()
+        if self._readers_pump and time.monotonic() - self._pumped < self.defer:
+            wait += self.defer
+        return wait
+
+    def _endpoints_changed(self) -> None:
+        # defer only where every endpoint pumps when it reads (SimBus): a socketcand client or a
+        # pipe to another process does not, and gets its frames from the thread, on time
+        self._readers_pump = all(getattr(ep, "pumps", False) for eps in self.endpoints.values() for ep in eps)
 
     def stop(self) -> None:
         self._stop.set()

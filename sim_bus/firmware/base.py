@@ -66,6 +66,12 @@ class Twin(ABC):
     def on_frame(self, msg: can.Message, t: float) -> None:
         """A frame on the twin's bus at time t (every frame, its own excepted)."""
 
+    def passive(self, msg: can.Message) -> bool:
+        """Would on_frame(msg) now leave the plant alone: neither read the encoder nor change the
+        torque? (Then the world need not integrate up to the frame's instant.) False unless a
+        protocol knows better."""
+        return False
+
     def on_period(self, t: float, q: float, qd: float) -> None:
         self.q, self.qd = q, qd
 

@@ -125,6 +125,16 @@ def od_table(node: int, rated_mnm: int, counts_per_rev: int = 4096) -> dict[tupl
 
 # One mapped object of a PDO: (its dictionary entry or None, size [bytes], signed, lo, hi)
 Mapped = tuple[list | None, int, bool, int, int]
+_FORMATS = {(1, False): "B", (2, False): "H", (4, False): "I", (1, True): "b", (2, True): "h", (4, True): "i"}
+
+
+def _packer(mapped: tuple[Mapped, ...]) -> str | None:
+    """A PDO's mapping as one little-endian struct format, so the cyclic path packs and unpacks it
+    in one call (struct caches the compiled format; a format string, unlike a Struct, keeps the
+    twin copyable); None when a dummy entry or an odd size needs the general path."""
+    if any(entry is None or (size, signed) not in _FORMATS for entry, size, signed, _, _ in mapped):
+        return None
+    return "<" + "".join(_FORMATS[(size, signed)] for _, size, signed, _, _ in mapped)
 
 
 @dataclass(frozen=True)
@@ -138,6 +148,7 @@ class _TpdoConfig:
     inhibit: float                   # [s]
     timer: float                     # event timer [s]
     mapped: tuple[Mapped, ...]
+    packer: str | None               # the mapping as one struct format (None: a dummy entry in it)
 
 
 @dataclass
@@ -162,7 +173,7 @@ class Cia402Twin(Twin):
     @property
     def torque_enabled(self) -> bool:
         # torque in CST only: enabled in homing mode the drive holds the motor still
-        return self.state in states.TORQUE_STATES and self.od[(0x6061, 0)][0] == protocol.MODE_CST
+        return self.state in states.TORQUE_STATES and self._e_mode[0] == protocol.MODE_CST
 
     def __init__(self, joint, send):
         super().__init__(joint, send)
@@ -206,17 +217,26 @@ class Cia402Twin(Twin):
         self._rpdo_of_cob = {g(0x1400 + i, 1) & 0x7FF: i for i in range(4) if not g(0x1400 + i, 1) >> 31}
         self._rpdo_mapped = [self._mapped(0x1600 + i) for i in range(4)]
         self._rpdo_len = [sum(m[1] for m in mapped) for mapped in self._rpdo_mapped]
+        self._rpdo_struct = [_packer(mapped) for mapped in self._rpdo_mapped]
         self._rpdo_sync = [g(0x1400 + i, 2) <= 240 for i in range(4)]
         self._rpdo_timers = [(i, g(0x1400 + i, 5) / 1000.0) for i in range(4) if g(0x1400 + i, 5)]
         tpdos = [_TpdoConfig(i, g(0x1800 + i, 1) & 0x7FF, g(0x1800 + i, 2), g(0x1800 + i, 6),
-                             g(0x1800 + i, 3) * 100e-6, g(0x1800 + i, 5) / 1000.0, self._mapped(0x1A00 + i))
-                 for i in range(4) if not g(0x1800 + i, 1) >> 31]
+                             g(0x1800 + i, 3) * 100e-6, g(0x1800 + i, 5) / 1000.0, mapped, _packer(mapped))
+                 for i in range(4) if not g(0x1800 + i, 1) >> 31 for mapped in (self._mapped(0x1A00 + i),)]
         self._sync_tpdos = [p for p in tpdos if p.kind <= 240]
         self._event_tpdos_cfg = [p for p in tpdos if p.kind >= 254]
         self._consumers = [((v >> 16) & 0x7F, (v & 0xFFFF) / 1000.0)
                            for v in (g(0x1016, s) for s in range(1, 5)) if (v >> 16) & 0x7F and v & 0xFFFF]
         self._timed = bool(self._rpdo_timers or self._consumers)
-        self._controlword_entry = self.od[(0x6040, 0)]
+        od = self.od
+        self._controlword_entry = od[(0x6040, 0)]
+        # the manufacturer and device profile entries the cyclic path moves (replaced only by a reboot)
+        self._e_mode = od[(0x6061, 0)]
+        self._e_status = od[(0x6041, 0)]
+        self._e_target, self._e_max = od[(0x6071, 0)], od[(0x6072, 0)]
+        self._e_pos, self._e_vel, self._e_tq = od[(0x6064, 0)], od[(0x606C, 0)], od[(0x6077, 0)]
+        self._e_hb = od[(0x1017, 0)]
+        self._steady: tuple[int, str, int, str] | None = None   # see _controlword
 
     def _mapped(self, map_index: int) -> tuple[Mapped, ...]:
         out = []
@@ -232,10 +252,10 @@ class Cia402Twin(Twin):
     def _set_status(self, state: str) -> None:
         self.state = state
         sw = STATUS[state]
-        if self.od[(0x6061, 0)][0] == protocol.MODE_HOMING:     # the homing mode's own bits
+        if self._e_mode[0] == protocol.MODE_HOMING:     # the homing mode's own bits
             sw |= {"idle": protocol.SW_TARGET_REACHED, "error": protocol.SW_HOMING_ERROR | protocol.SW_TARGET_REACHED,
                    "attained": protocol.SW_TARGET_REACHED | protocol.SW_HOMING_ATTAINED}[self.homing]
-        self.od[(0x6041, 0)][0] = sw
+        self._e_status[0] = sw
 
     def power_on(self, t: float) -> None:
         """Boot-up frame, then PRE-OPERATIONAL; the 402 machine goes to SWITCH ON DISABLED."""
@@ -298,16 +318,22 @@ class Cia402Twin(Twin):
     def on_frame(self, msg: can.Message, t: float) -> None:
         if self.deaf or msg.is_extended_id or msg.is_remote_frame:
             return
-        arb, data, n = msg.arbitration_id, bytes(msg.data), self.node_id
+        arb, n = msg.arbitration_id, self.node_id
         self.last_rx = t
         if arb == self._sync_cob:
             self.frames_in += 1
-            self._sync(data, t)
-        elif arb in self._rpdo_of_cob:
+            self._sync(bytes(msg.data), t)
+            return
+        rpdo = self._rpdo_of_cob.get(arb)
+        if rpdo is not None:
             if self.nmt == OPERATIONAL:
                 self.frames_in += 1
-                self._rpdo_received(self._rpdo_of_cob[arb], data, t)
-        elif arb == protocol.NMT:
+                self._rpdo_received(rpdo, bytes(msg.data), t)
+            return
+        if 0x180 <= arb < 0x580:
+            return                                    # another node's PDO (the bulk of a bus's frames)
+        data = bytes(msg.data)
+        if arb == protocol.NMT:
             self.frames_in += 1
             if len(data) == 2 and data[1] in (0, n):
                 self._nmt(data[0], t)
@@ -318,6 +344,22 @@ class Cia402Twin(Twin):
             producer = arb - protocol.HEARTBEAT
             self._hb_seen[producer] = t              # a consumer watches it from its first heartbeat
             self._hb_lost.discard(producer)
+
+    def passive(self, msg: can.Message) -> bool:
+        """on_frame's branches that touch neither the encoder nor the torque: a synchronous RPDO
+        of the right length (latched until the SYNC), another node's PDO, a heartbeat, a frame not
+        heard."""
+        if self.deaf or msg.is_extended_id or msg.is_remote_frame:
+            return True
+        arb = msg.arbitration_id
+        if arb == self._sync_cob:
+            return False
+        rpdo = self._rpdo_of_cob.get(arb)
+        if rpdo is not None:
+            return self.nmt != OPERATIONAL or (self._rpdo_sync[rpdo] and len(msg.data) == self._rpdo_len[rpdo])
+        if 0x180 <= arb < 0x580:
+            return True
+        return protocol.HEARTBEAT < arb <= protocol.HEARTBEAT + 0x7F and len(msg.data) == 1
 
     def _nmt(self, cmd: int, t: float) -> None:
         if cmd == protocol.NMT_START:
@@ -509,7 +551,7 @@ class Cia402Twin(Twin):
         for cfg in self._sync_tpdos:
             tp = self._tpdo[cfg.i]
             if cfg.kind == 0:
-                packed = self._pack(cfg.mapped)
+                packed = self._pack(cfg.mapped, cfg.packer)
                 if packed != tp.last:                 # synchronous acyclic: after a change
                     self._transmit(cfg, packed, t)
                 continue
@@ -518,12 +560,12 @@ class Cia402Twin(Twin):
             if tp.count == 254:
                 if self.sync_counter == cfg.start:
                     tp.count = cfg.kind
-                    self._transmit(cfg, self._pack(cfg.mapped), t)
+                    self._transmit(cfg, self._pack(cfg.mapped, cfg.packer), t)
             else:
                 tp.count -= 1
                 if tp.count == 0:
                     tp.count = cfg.kind
-                    self._transmit(cfg, self._pack(cfg.mapped), t)
+                    self._transmit(cfg, self._pack(cfg.mapped, cfg.packer), t)
 
     def _transmit(self, cfg: _TpdoConfig, packed: bytes, t: float) -> None:
         tp = self._tpdo[cfg.i]
@@ -536,12 +578,22 @@ class Cia402Twin(Twin):
             return
         for cfg in self._event_tpdos_cfg:
             tp = self._tpdo[cfg.i]
-            packed = self._pack(cfg.mapped)
+            packed = self._pack(cfg.mapped, cfg.packer)
             due = packed != tp.last or (cfg.timer > 0 and t - tp.last_tx >= cfg.timer - 1e-9)
             if due and t - tp.last_tx >= cfg.inhibit - 1e-9:
                 self._transmit(cfg, packed, t)
 
     def _apply_rpdo(self, i: int, data: bytes) -> None:
+        packer = self._rpdo_struct[i]
+        if packer is not None:                        # the length was checked on reception
+            cw_entry = self._controlword_entry
+            for (entry, _, _, _, _), value in zip(self._rpdo_mapped[i], struct.unpack(packer, data), strict=True):
+                if entry is cw_entry:
+                    self._controlword(value)
+                else:
+                    entry[0] = value                  # type: ignore[index]  # no dummy entry (_packer)
+            self._apply_torque()
+            return
         offset = 0
         for entry, size, signed, _, _ in self._rpdo_mapped[i]:
             chunk = data[offset:offset + size]
@@ -556,7 +608,12 @@ class Cia402Twin(Twin):
         self._apply_torque()
 
     @staticmethod
-    def _pack(mapped: tuple[Mapped, ...]) -> bytes:
+    def _pack(mapped: tuple[Mapped, ...], packer: str | None = None) -> bytes:
+        if packer is not None:
+            try:
+                return struct.pack(packer, *[entry[0] for entry, _, _, _, _ in mapped])   # type: ignore[index]
+            except struct.error:
+                pass                                  # a value out of its type's range: saturated below
         out = bytearray()
         for entry, size, signed, lo, hi in mapped:
             value = entry[0] if entry is not None else 0
@@ -564,18 +621,24 @@ class Cia402Twin(Twin):
         return bytes(out)
 
     def _update_actuals(self) -> None:
-        self.od[(0x6064, 0)][0] = int(math.floor(self.motor_angle() * self.counts_per_rad)) - self.position_origin
-        self.od[(0x606C, 0)][0] = int(round(self.motor_velocity() * self.vel_per_rad_s))
-        self.od[(0x6077, 0)][0] = int(round(self.torque_motor / self.rated * 1000.0))
+        u = self.units                                # motor_angle(), motor_velocity(), inlined
+        counts = math.floor(u.sign * u.gear * (self.q - u.zero) * self.counts_per_rad)
+        self._e_pos[0] = int(counts) - self.position_origin
+        self._e_vel[0] = int(round(u.sign * u.gear * self.qd * self.vel_per_rad_s))
+        self._e_tq[0] = int(round(self.torque_motor / self.rated * 1000.0))
 
     # ------------------------------------------------------------ the 402 state machine
     def _controlword(self, cw: int) -> None:
-        self.od[(0x6040, 0)][0] = cw
+        mode = self._e_mode[0]
+        if cw == self._cw_prev and self._steady == (cw, self.state, mode, self.homing):
+            self._apply_torque()   # the same command again in the state it left unchanged: nothing else changes
+            return
+        self._controlword_entry[0] = cw
         previous = self._cw_prev
         command = states.decode_command(cw, previous)
         self._cw_prev = cw
-        new = states.next_state(self.state, command)
-        mode = self._get(0x6061, 0)
+        before = self.state
+        new = states.next_state(before, command)
         if new == states.OPERATION_ENABLED and self.state != new and mode not in SUPPORTED_MODES:
             new = self.state                          # this drive runs CST and homing only
         if self.state == states.FAULT and new != states.FAULT:
@@ -588,6 +651,8 @@ class Cia402Twin(Twin):
             self._home()
         self._set_status(new)
         self._apply_torque()
+        # decode_command(cw, cw) has no edges: applied again it is the same command
+        self._steady = (cw, new, mode, self.homing) if cw == previous and new == before else None
 
     def _home(self) -> None:
         """Homing operation start: methods 35/37 take the present position as the home position."""
@@ -600,9 +665,9 @@ class Cia402Twin(Twin):
         self._update_actuals()
 
     def _apply_torque(self) -> None:
-        if self.torque_enabled:
-            lim = self._get(0x6072, 0)
-            tq = max(-lim, min(lim, self._get(0x6071, 0)))
+        if self.state in states.TORQUE_STATES and self._e_mode[0] == protocol.MODE_CST:     # torque_enabled
+            lim = self._e_max[0]
+            tq = max(-lim, min(lim, self._e_target[0]))
             self.torque_motor = tq / 1000.0 * self.rated
         else:
             self.torque_motor = 0.0                   # quick stop / disabled: torque off
@@ -636,7 +701,7 @@ class Cia402Twin(Twin):
         if self._event_tpdos_cfg:
             self._update_actuals()
             self._event_tpdos(t)
-        hb = self.od[(0x1017, 0)][0] / 1000.0
+        hb = self._e_hb[0] / 1000.0
         if hb > 0 and self.nmt != BOOT and t - self._last_hb >= hb - 1e-9:
             self._last_hb = t
             self.send(message(protocol.HEARTBEAT + self.node_id, [self.nmt]))
