@@ -152,15 +152,22 @@ class SimRobot:
         self._epoch = time.time() - time.monotonic()  # frame stamps: seconds since the epoch, as python-can's
         self.overruns = 0
         self.behind_max = 0.0
-        # Real time: while a reader pumps (SimBus.recv in this process), the world's thread runs
-        # `defer` behind the events' instants, as a backstop for when nobody reads. Otherwise the
-        # thread and the reader take turns at the same work under one interpreter lock: the loop
-        # then waits for the thread's SYNC work right when it wakes to read (measured with 12
-        # joints: 15-33x the lockstep RMS, RPDO timeouts, against lockstep's RMS with the turns
-        # left to the reader). Physics is unaffected (events are handled at their own instants).
+        # Real time: while the world's work is heavy and a reader pumps (SimBus.recv in this
+        # process), the world's thread runs `defer` behind the events' instants, as a backstop for
+        # when nobody reads. Otherwise the thread and the reader take turns at the same work under
+        # one interpreter lock: the loop waits for the thread's SYNC work right when it wakes to
+        # read (12 joints, about 30 % of a period: 14-19x the lockstep RMS or RPDO timeouts, against
+        # lockstep's RMS with the work left to the reader). A light world (2 joints, 6-10 %) is done
+        # with its SYNC work before the loop wakes read_offset later, and on time the loop's reads
+        # find it done (measured: half the overruns, cycle p99 150-200 against 260-320 us). Heavy:
+        # above DEFER_ABOVE of the wall clock over the last second, light again below DEFER_BELOW;
+        # it starts deferring. Physics is unaffected (events are handled at their own instants).
         # Only where every endpoint pumps: one that does not (a socketcand client, the pipe to
         # another process) would get its frames late (_endpoints_changed).
         self.defer = 3.0 * self.period
+        self.deferring = True
+        self.load = math.nan                          # the world's work per wall-clock second
+        self._load_at = (time.monotonic(), 0.0)
         self._pumped = -math.inf
         self._readers_pump = True
         self.work_s = 0.0                             # simulator work, apart from the host's
@@ -502,11 +509,25 @@ class SimRobot:
             if wait > 0:
                 kick.wait(wait)
 
+    DEFER_ABOVE, DEFER_BELOW = 0.2, 0.12
+
+    def _judge_load(self, now: float) -> None:
+        """Once a second: is the world's work heavy enough for its thread to defer (above)?"""
+        t0, w0 = self._load_at
+        if now - t0 < 1.0:
+            return
+        self.load = (self.work_s - w0) / (now - t0)
+        self._load_at = (now, self.work_s)
+        self.deferring = self.load > (self.DEFER_BELOW if self.deferring else self.DEFER_ABOVE)
+
     def _thread_wait(self, nxt: float) -> float:
         """How long the world's thread sleeps before its next turn at world time nxt: `defer`
-        longer while a reader pumps (the work is done in the reader's thread, when it looks)."""
+        longer while its work is heavy and a reader pumps (the work is then done in the reader's
+        thread, when it looks)."""
+        now = time.monotonic()
+        self._judge_load(now)
         wait = nxt - self.now()
-        if self._readers_pump and time.monotonic() - self._pumped < self.defer:
+        if self.deferring and self._readers_pump and now - self._pumped < self.defer:
             wait += self.defer
         return wait
 

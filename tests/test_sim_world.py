@@ -163,6 +163,32 @@ def test_the_worlds_thread_defers_to_a_reader_that_pumps():
     assert 0.0 < sim._thread_wait(sim.now() + 0.05) <= 0.05
 
 
+def test_the_worlds_thread_defers_only_while_the_worlds_work_is_heavy():
+    run = load_run(CONFIGS / "runs" / "default.yaml")
+    sim = world.SimRobot(run.robot, run.case, run.loop.period, realtime=True)
+    assert sim.deferring                                                # from the start
+    t0 = time.monotonic()
+
+    def second(work: float) -> None:                                    # one second with this much work
+        nonlocal t0
+        sim._load_at = (t0, sim.work_s)
+        sim.work_s += work
+        t0 += 1.0
+        sim._judge_load(t0)
+    second(0.15)
+    assert sim.load == pytest.approx(0.15) and sim.deferring           # hysteresis: still above 0.12
+    second(0.08)
+    assert not sim.deferring                                            # light: on time
+    sim.pump()
+    assert 0.0 < sim._thread_wait(sim.now() + 0.05) <= 0.05             # a pump does not make it defer
+    second(0.15)
+    assert not sim.deferring                                            # below 0.2: stays on time
+    second(0.3)
+    assert sim.deferring
+    sim.pump()
+    assert sim.defer < sim._thread_wait(sim.now() + 0.05)
+
+
 def test_a_push_wakes_a_reader_waiting_on_the_bus():
     """_push takes no lock and notifies only a counted waiter: the count must be in place before
     the reader looks at the queue, or a frame pushed in between would wait out the timeout."""
