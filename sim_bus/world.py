@@ -28,7 +28,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
 import can
 import numpy as np
@@ -90,7 +90,7 @@ class _HostFrame:
 
     __slots__ = ("channel", "msg", "sender")
 
-    def __init__(self, world: SimRobot, channel: str, msg: can.Message, sender: Any):
+    def __init__(self, channel: str, msg: can.Message, sender: Any):
         self.channel, self.msg, self.sender = channel, msg, sender
 
 
@@ -123,7 +123,7 @@ class SimRobot:
         else:
             self.plant.reset(np.zeros(n), np.zeros(n), "equilibrium")
         self.t = 0.0                  # the plant's time
-        self._events: list = []       # heap of (time, seq, fn)
+        self._events: list = []       # heap of (time, seq, fn or _HostFrame)
         self._seq = itertools.count()
         self.channels: dict[str, str] = {name: bus.channel for name, bus in robot.buses.items()}
         self.endpoints: dict[str, list] = {ch: [] for ch in self.channels.values()}
@@ -168,7 +168,7 @@ class SimRobot:
         self.deferring = True
         self.load = math.nan                          # the world's work per wall-clock second
         self._load_at = (time.monotonic(), 0.0)
-        self._pumped = -math.inf
+        self._last_pump = -math.inf
         self._readers_pump = True
         self.work_s = 0.0                             # simulator work, apart from the host's
         self.pumped_s = 0.0                           # the part of it done in readers' threads (pump)
@@ -222,7 +222,7 @@ class SimRobot:
         return t + self._t0 if self.realtime else t
 
     # ------------------------------------------------------------ events
-    def _at(self, t: float, fn: Callable[[float], None]) -> None:
+    def _at(self, t: float, fn: Callable[[float], None] | _HostFrame) -> None:
         heapq.heappush(self._events, (t, next(self._seq), fn))
 
     def next_event_time(self) -> float:
@@ -271,7 +271,7 @@ class SimRobot:
             if self.host_delay <= 0.0:       # on the bus at the present instant: handled at once
                 self._bus_frame(channel, copy, sender, self.t)
             else:
-                self._at(self.t + self.host_delay, _HostFrame(self, channel, copy, sender))  # type: ignore[arg-type]
+                self._at(self.t + self.host_delay, _HostFrame(channel, copy, sender))
 
     def _take_inbox(self) -> None:
         inbox = self._inbox
@@ -279,7 +279,7 @@ class SimRobot:
             t, channel, msg, sender = inbox.popleft()
             # the world may have run past the instant the host stamped (it was working): the frame
             # is on the bus at the world's present instead, never in its past
-            self._at(max(t, self.t), _HostFrame(self, channel, msg, sender))  # type: ignore[arg-type]
+            self._at(max(t, self.t), _HostFrame(channel, msg, sender))
 
     def _passive(self, ev: _HostFrame) -> bool:
         """Does a host frame leave the plant alone at its instant: no drive samples its encoder or
@@ -288,16 +288,15 @@ class SimRobot:
         In real time this saves one integration per host frame (12 a period for 12 joints)."""
         return not self.frame_hooks and all(tw.passive(ev.msg) for tw in self.twins_on[ev.channel])
 
-    def _event(self, te: float, fn: Callable[[float], None]) -> None:
+    def _event(self, te: float, fn: Callable[[float], None] | _HostFrame) -> None:
         """Run one event of the heap at its instant te, the plant integrated up to it first unless
         the event is a passive host frame (above)."""
-        if type(fn) is _HostFrame:
-            ev = cast(_HostFrame, fn)
-            if self._passive(ev):
-                self._bus_frame(ev.channel, ev.msg, ev.sender, max(te, self.t), sample=False)
+        if isinstance(fn, _HostFrame):
+            if self._passive(fn):
+                self._bus_frame(fn.channel, fn.msg, fn.sender, max(te, self.t), sample=False)
             else:
                 self._integrate_to(max(te, self.t))
-                self._bus_frame(ev.channel, ev.msg, ev.sender, self.t)
+                self._bus_frame(fn.channel, fn.msg, fn.sender, self.t)
             return
         self._integrate_to(max(te, self.t))
         fn(self.t)
@@ -470,7 +469,7 @@ class SimRobot:
                 done = time.perf_counter() - t_work
                 self.work_s += done
                 self.pumped_s += done
-                self._pumped = time.monotonic()
+                self._last_pump = time.monotonic()
             finally:
                 self.lock.release()
 
@@ -527,7 +526,7 @@ class SimRobot:
         now = time.monotonic()
         self._judge_load(now)
         wait = nxt - self.now()
-        if self.deferring and self._readers_pump and now - self._pumped < self.defer:
+        if self.deferring and self._readers_pump and now - self._last_pump < self.defer:
             wait += self.defer
         return wait
 

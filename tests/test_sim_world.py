@@ -159,7 +159,7 @@ def test_the_worlds_thread_defers_to_a_reader_that_pumps():
     assert 0.0 < sim._thread_wait(sim.now() + 0.05) <= 0.05
     sim.detach(ch, other)
     assert sim.defer < sim._thread_wait(sim.now() + 0.05)
-    sim._pumped -= 2 * sim.defer                                        # no pump for a while: on time again
+    sim._last_pump -= 2 * sim.defer                                        # no pump for a while: on time again
     assert 0.0 < sim._thread_wait(sim.now() + 0.05) <= 0.05
 
 

@@ -55,6 +55,7 @@ ERR_GENERIC, ERR_COMMUNICATION = 0x01, 0x10    # error register 0x1001 bits
 SUPPORTED_MODES = (protocol.MODE_HOMING, protocol.MODE_CST)
 HOMING_CURRENT_POSITION = (35, 37)             # the homing methods that take the present position
 ACTUALS = (0x6064, 0x606C, 0x6077)             # read live over SDO
+PDO_IDS = range(0x180, 0x580)                  # the default TPDO1-4 and RPDO1-4 COB-IDs of every node
 
 
 def _pdo_types_ok(value: int) -> bool:
@@ -330,7 +331,7 @@ class Cia402Twin(Twin):
                 self.frames_in += 1
                 self._rpdo_received(rpdo, bytes(msg.data), t)
             return
-        if 0x180 <= arb < 0x580:
+        if arb in PDO_IDS:
             return                                    # another node's PDO (the bulk of a bus's frames)
         data = bytes(msg.data)
         if arb == protocol.NMT:
@@ -357,7 +358,7 @@ class Cia402Twin(Twin):
         rpdo = self._rpdo_of_cob.get(arb)
         if rpdo is not None:
             return self.nmt != OPERATIONAL or (self._rpdo_sync[rpdo] and len(msg.data) == self._rpdo_len[rpdo])
-        if 0x180 <= arb < 0x580:
+        if arb in PDO_IDS:
             return True
         return protocol.HEARTBEAT < arb <= protocol.HEARTBEAT + 0x7F and len(msg.data) == 1
 
@@ -621,10 +622,8 @@ class Cia402Twin(Twin):
         return bytes(out)
 
     def _update_actuals(self) -> None:
-        u = self.units                                # motor_angle(), motor_velocity(), inlined
-        counts = math.floor(u.sign * u.gear * (self.q - u.zero) * self.counts_per_rad)
-        self._e_pos[0] = int(counts) - self.position_origin
-        self._e_vel[0] = int(round(u.sign * u.gear * self.qd * self.vel_per_rad_s))
+        self._e_pos[0] = int(math.floor(self.motor_angle() * self.counts_per_rad)) - self.position_origin
+        self._e_vel[0] = int(round(self.motor_velocity() * self.vel_per_rad_s))
         self._e_tq[0] = int(round(self.torque_motor / self.rated * 1000.0))
 
     # ------------------------------------------------------------ the 402 state machine
@@ -665,7 +664,7 @@ class Cia402Twin(Twin):
         self._update_actuals()
 
     def _apply_torque(self) -> None:
-        if self.state in states.TORQUE_STATES and self._e_mode[0] == protocol.MODE_CST:     # torque_enabled
+        if self.torque_enabled:
             lim = self._e_max[0]
             tq = max(-lim, min(lim, self._e_target[0]))
             self.torque_motor = tq / 1000.0 * self.rated
