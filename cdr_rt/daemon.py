@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 from typing import Any, cast
 
@@ -31,6 +32,7 @@ from .config import RunConfig, load_run, load_section, run_to_plain
 from .launch import Launched, StartupError, launch
 from .loop import ControlLoop
 from .recorder import Recorder
+from .requests import Request
 from .schema import ConfigError
 from .telemetry import TelemetryDrain
 
@@ -38,6 +40,11 @@ log = logging.getLogger(__name__)
 
 
 SOCKETCAND_LOGGER = "can.interfaces.socketcand.socketcand"
+
+# `cdr-rt run`'s exit codes (docs/cli.md): 2 is a bad configuration or argument (cdr_rt.cli)
+EXIT_OK = 0             # ran to its end (duration, `cdr-rt stop`, SIGTERM/SIGINT) with no fault latched
+EXIT_FAILED = 1         # could not start (socket, bus, bring-up) or the control thread died
+EXIT_FAULTED = 3        # ended with a fault latched: the robot was left in the fault's safe state
 
 
 class RoutineSocketcandReads(logging.Filter):
@@ -306,6 +313,8 @@ class Daemon:
         self.ready = False
         self.swap_log: list[dict] = []
         self._status_snapshot: tuple[float, dict] | None = None
+        self._reports: dict[int, dict] = {}      # id(fault) -> its black box, full (built once, off the loop)
+        self.final_line = ""                     # the run's verdict, printed last by `cdr-rt run`
         self.identity: dict = {"pid": os.getpid(), "run_file": run_path, "robot": run.robot.name, "socket": None}
 
     # -------------------------------------------------------------- requests
@@ -327,16 +336,15 @@ class Daemon:
                 self._refresh_status()
                 snap = self._status_snapshot
                 assert snap is not None
-            return dict(snap[1])
+            out = dict(snap[1])
+            if req.get("black_box") == "full":      # every cycle of each fault's window
+                out["black_boxes"] = [self.black_box_report(i) for i in range(len(self.black_boxes))]
+            return out
         if cmd == "swap":
             return self.swap(req.get("file"))
         if cmd == "reset-fault":
             assert loop is not None       # the control socket serves only once the loop is launched
-            fut = loop.call_in_loop(loop.reset_fault)
-            try:
-                return {"ok": True, "result": fut.result(timeout=10.0)}
-            except Exception as exc:
-                return {"ok": False, "error": f"reset failed: {exc}"}
+            return self.reset_fault()
         if cmd == "stop":
             self.stop_event.set()
             return {"ok": True, "result": "stopping"}
@@ -346,8 +354,31 @@ class Daemon:
         known = ", ".join(["status", "swap", "reset-fault", "stop", *self.commands])
         return {"ok": False, "error": f"unknown command {cmd!r}; known: {known}"}
 
+    def reset_fault(self, timeout: float = 10.0) -> dict:
+        """The reset runs in the control thread at a cycle boundary; a caller that gives up first
+        withdraws it (a cancelled reset never runs), one already running is waited for to its end."""
+        loop = self.loop
+        assert loop is not None
+        fut = loop.call_in_loop(loop.reset_fault)
+        try:
+            result = fut.result(timeout=timeout)
+        except FutureTimeout:
+            if fut.cancel():
+                return {"ok": False, "applied": False,
+                        "error": f"not applied: the control thread did not reach a cycle boundary in {timeout:g} s"}
+            try:
+                result = fut.result()
+            except Exception as exc:
+                return {"ok": False, "error": f"reset failed: {exc}"}
+        except Exception as exc:
+            return {"ok": False, "error": f"reset failed: {exc}"}
+        if self.telemetry is not None:
+            self.telemetry.event("reset", str(result), {"cycle": loop.k})
+        return {"ok": True, "result": result}
+
     def swap(self, path: Any, cfg=None) -> dict:
-        """Validate off the control thread, switch at a cycle boundary; a rejected file changes nothing."""
+        """Validate off the control thread, switch at a cycle boundary; a rejected file changes nothing,
+        and a swap the loop could not apply (faulted, stopped) is dropped, never applied later."""
         loop = self.loop
         assert loop is not None
         if cfg is None:
@@ -366,19 +397,28 @@ class Daemon:
             except ValueError as exc:
                 log.error("swap to %s rejected: %s", path, exc)
                 return {"ok": False, "error": str(exc)}
-        before = loop.swaps
-        loop.request_swap(cfg)
-        deadline = time.monotonic() + 2.0
-        while loop.swaps == before and time.monotonic() < deadline and loop.safety.fault is None:
-            time.sleep(0.002)
-        if loop.swaps == before:
-            return {"ok": False, "error": "not swapped (the loop is faulted or not running)"}
-        rec = {"controller": cfg.type, "cycle": loop.swap_cycle, "file": path}
+        req = loop.request_swap(cfg, what=f"swap to {cfg.type} from {path}")
+        self.answer(req, 2.0)
+        if not req.applied:
+            return {**req.answer(), "file": path}
+        rec = {"controller": cfg.type, "cycle": req.cycle, "file": path}
         self.swap_log.append(rec)
+        log.info("swapped to %s (%s) at cycle %d", cfg.type, path, req.cycle)
+        return {**req.answer(), **rec}
+
+    def answer(self, req: Request, timeout: float) -> Request:
+        """Wait for a request's one answer and record it: applied (at its cycle) or refused (why)."""
+        loop = self.loop
+        assert loop is not None
+        req.wait(timeout, lambda: f"not applied within {timeout:g} s: the loop is {loop.refusal() or 'late'}")
         if self.telemetry is not None:
-            self.telemetry.event("swap", f"controller {cfg.type} from {path}", rec)
-        log.info("swapped to %s (%s) at cycle %d", cfg.type, path, loop.swap_cycle)
-        return {"ok": True, **rec}
+            if req.applied:
+                self.telemetry.event(req.kind, req.what, {"cycle": req.cycle, **req.detail})
+            else:
+                self.telemetry.event("refused", f"{req.what}: {req.reason}", {"kind": req.kind, "reason": req.reason})
+        if not req.applied:
+            log.warning("%s refused: %s", req.what, req.reason)
+        return req
 
     def reload(self) -> None:
         """SIGHUP: re-read the run file; swap if its controller section changed."""
@@ -404,7 +444,46 @@ class Daemon:
         st["tracking"] = self.loop.tracking()
         st["ok"] = True
         st["snapshot_age_limit_s"] = 0.1
+        if self.loop.black_boxes:                # the newest fault's window: its digest, the last 200 cycles
+            st["black_box"] = self.black_box_report(len(self.loop.black_boxes) - 1, last_rows=200)
         self._status_snapshot = (time.monotonic(), st)
+
+    @property
+    def black_boxes(self) -> list:
+        return self.loop.black_boxes if self.loop is not None else []
+
+    def black_box_report(self, i: int, last_rows: int | None = None) -> dict:
+        """Fault i's black box (cdr_rt.blackbox): the fault, the digest with its evidence, the cycles."""
+        loop = self.loop
+        assert loop is not None
+        fault, rows = loop.black_boxes[i]
+        full = self._reports.get(id(fault))
+        if full is None:
+            full = {"fault": fault.as_dict(), **loop.blackbox.report(rows, fault.as_dict())}
+            self._reports[id(fault)] = full
+        if last_rows is None:
+            return full
+        cols = full.get("per_cycle", {})
+        return {**full, "per_cycle": {k: v[-last_rows:] for k, v in cols.items()}}
+
+    def _drain_events(self) -> None:
+        """What the control thread queued (cdr_rt.loop.ControlLoop.events): recorded and logged here."""
+        loop = self.loop
+        assert loop is not None
+        while loop.events:
+            kind, detail, data = loop.events.popleft()
+            if kind == "black_box":
+                i = next((i for i, (f, _) in enumerate(loop.black_boxes) if str(f) == detail), None)
+                if i is None:
+                    continue
+                rep = self.black_box_report(i)
+                log.error("black box of %s: %s", detail, _digest_line(rep))
+                if self.telemetry is not None:
+                    self.telemetry.event("fault", detail, {**rep["fault"], "black_box": rep}, fault=True)
+                continue
+            log.info("%s: %s", kind, detail)
+            if self.telemetry is not None:
+                self.telemetry.event(kind, detail, data)
 
     # -------------------------------------------------------------- lifecycle
     def _control_thread(self) -> None:
@@ -423,17 +502,17 @@ class Daemon:
         try:
             self.server = ControlServer(sock_path, self.handle, run.daemon.max_message)
         except AlreadyRunning as exc:
-            print(f"cdr-rt: {exc}", file=sys.stderr)
-            return 1
+            self.final_line = f"cdr-rt: {exc}"
+            return EXIT_FAILED
         except OSError as exc:
-            print(f"cdr-rt: cannot create the control socket {sock_path}: {exc}", file=sys.stderr)
-            return 1
+            self.final_line = f"cdr-rt: cannot create the control socket {sock_path}: {exc}"
+            return EXIT_FAILED
         try:
             self.launched = launch(run)
         except StartupError as exc:
-            print(f"cdr-rt: {exc}", file=sys.stderr)
+            self.final_line = f"cdr-rt: {exc}"
             self.server.close()
-            return 1
+            return EXIT_FAILED
         self.loop = self.launched.loop
         self.loop.on_fault.append(self._on_fault)
         # one thread drains the telemetry ring for every consumer (recording, live view, extensions)
@@ -454,7 +533,6 @@ class Daemon:
         signal.signal(signal.SIGHUP, lambda *a: self.hup.set())
         ctl = threading.Thread(target=self._control_thread, name="control", daemon=True)
         ctl.start()
-        code = 0
         try:
             self._supervise(ctl)
         finally:
@@ -464,6 +542,7 @@ class Daemon:
                 self.loop.stop()          # torque to the safe state, drives disabled
             except Exception:  # pragma: no cover - a vanished bus at exit
                 log.exception("safe stop")
+            self._drain_events()                      # the last events (a fault's black box) are recorded
             for inj in self.launched.injectors:      # what the simulated bus injected, and when
                 for ev in inj.events:
                     self.telemetry.event("injected_fault", f"{inj.spec.kind}: {ev['what']}",
@@ -491,12 +570,22 @@ class Daemon:
                 print(file=sys.stderr)
             self._write_summary()
         err = self.control_error
+        fault = self.loop.safety.fault
         if err is not None:
             if isinstance(err, (BringupError, StartupError)):
-                print(f"cdr-rt: startup failed, drives left disabled: {err}", file=sys.stderr)
+                self.final_line = f"cdr-rt: startup failed, drives left disabled: {err}"
             else:
-                print(f"cdr-rt: control loop stopped by {type(err).__name__}: {err}", file=sys.stderr)
-            code = 1
+                self.final_line = f"cdr-rt: control loop stopped by {type(err).__name__}: {err}"
+            code = EXIT_FAILED
+        elif fault is not None:
+            self.final_line = (f"cdr-rt: the run ended FAULTED, the robot in the safe state of {fault.cause}: "
+                               f"{fault} (exit {EXIT_FAULTED})")
+            code = EXIT_FAULTED
+        else:
+            seen = len(self.loop.safety.faults_seen)
+            self.final_line = (f"cdr-rt: the run ended as asked after {self.loop.k * self.loop.T:.3f} s of loop time"
+                               + (f"; {seen} fault(s) latched and reset on the way" if seen else "")
+                               + f" (exit {EXIT_OK})")
         return code
 
     def _supervise(self, ctl: threading.Thread) -> None:
@@ -507,6 +596,7 @@ class Daemon:
         last_cycle = -1
         while not self.stop_event.wait(0.05):
             now = time.monotonic()
+            self._drain_events()
             if self._status_snapshot is None or now - self._status_snapshot[0] >= 0.1:
                 self._refresh_status()
             if self.hup.is_set():
@@ -550,9 +640,8 @@ class Daemon:
                 f"{'FAULT ' + f.cause + (' ' + f.joint if f.joint else '') if f else loop.state.value}")
 
     def _on_fault(self, fault) -> None:
+        """In the control thread: only the datagram (non-blocking); the record is the supervisor's."""
         self.notifier.notify(f"STATUS=FAULT {fault.cause}")
-        if self.telemetry is not None:
-            self.telemetry.event("fault", str(fault), fault.as_dict(), fault=True)
 
     def _write_summary(self) -> None:
         if not self.summary_path or self.loop is None:
@@ -561,11 +650,27 @@ class Daemon:
         lp = {**loop.stats.summary(), "reads_past_next_sync": loop.reader.ahead,
               "sample_count_corrections": loop.reader.relabelled,
               "feedback_wait_timeouts": loop.reader.wait_timeouts, "sync": loop.schedule}
+        boxes = {id(f): i for i, (f, _) in enumerate(loop.black_boxes)}
+        faults = [{**f.as_dict(), **({"black_box": self.black_box_report(boxes[id(f)])} if id(f) in boxes else {})}
+                  for f in loop.safety.faults_seen]
         out = {"tracking": loop.tracking(), "loop": lp, "safety": loop.safety.counters(),
-               "faults": [f.as_dict() for f in loop.safety.faults_seen], "swaps": self.swap_log,
+               "faults": faults, "swaps": self.swap_log, "ended_faulted": loop.safety.fault is not None,
                "controller": loop.controller_cfg.type, "cycles": loop.k,
                "real_time_settings": [str(r) for r in loop.rt_reports],
                "recording": None if not self.recorder else {"path": str(self.recorder.path),
                                                             "messages": self.recorder.messages,
                                                             "bytes": self.recorder.bytes}}
         Path(self.summary_path).write_text(json.dumps(out, indent=1, default=_json_default))
+
+
+def _digest_line(rep: dict) -> str:
+    """One log line of a black box: the worst wake, the longest command gap per bus, the verdict."""
+    d = rep.get("digest", {})
+    if not d:
+        return "no cycles recorded"
+    gaps = ", ".join(f"{b} {g:.1f} ms" for b, g in d["command_gap_max_ms"].items())
+    ages = ", ".join(f"{j} {'-' if a is None else f'{a:.1f}'} ms" for j, a in d["feedback_age_max_ms"].items())
+    ev = d.get("evidence", {})
+    return (f"over the last {rep['window_s']:.2f} s: longest wake delay {d['wake_delay_max_ms']:.1f} ms at "
+            f"t={d['wake_delay_max_at_s']:.3f} s, longest gap between commands {gaps}, oldest feedback {ages}"
+            + (f"; {ev['verdict']}" if ev.get("verdict") else ""))

@@ -115,9 +115,10 @@ SCENARIOS = (
     Scenario("garbage payload (non-finite / out of range)", "corrupt_payload", SAFE, {}),
     Scenario("stuck encoder", "stuck_encoder", SAFE, {}),
     Scenario("encoder spike", "encoder_spike", EITHER, {"counts": 2000}),
-    # the joint's zero sits 0.05 rad of motor angle below +P_MAX: case 1 drives the reply across it
-    Scenario("encoder wrap at +-P_MAX", "none", RIDE_ANY, {}, protocols=("mit",),
-             overrides={"robot.joints.0.driver.zero_offset": -(12.5 - 0.05) / 4.0}),
+    # a robot file whose travel crosses +-P_MAX is refused (cdr-rt check: the reply's position is
+    # ambiguous there at a start); at run time, the drive's zero moved under a valid file (the vendor
+    # tool re-zeroed it): the reply jumps to just below +P_MAX, and case 1 drives it across
+    Scenario("drive's zero moved to +-P_MAX", "encoder_wrap", SAFE, {}, protocols=("mit",)),
     Scenario("drive fault", "drive_fault", SAFE, {}),
     Scenario("drive stops answering", "silent_drive", SAFE, {}),
     Scenario("drive reboots", "reboot", SAFE, {}, protocols=("cia402", "odrive")),

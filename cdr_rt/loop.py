@@ -9,10 +9,17 @@ record stage below) and passes one preallocated `CycleRecord` on.
 Lifecycle (LoopState): CONFIGURED -start-> ENABLED -begin-> RUNNING -fault-> FAULTED
 -reset_fault-> ENABLED -> RUNNING; any -stop-> STOPPED. A fault latches; the configured
 reaction (cdr_rt.reactions) runs until an explicit reset.
+
+Every begin (the start, each reset) starts the reference from the measured state and joins the
+run's motion over a shaped transition (cdr_rt.join); the loop's clock (cycle k, time k T) runs on
+across resets, the motion keeps a clock of its own. Requests from other threads (swaps,
+reference switches, setpoints; cdr_rt.requests) are applied at a cycle boundary or dropped, and
+a fault drops what is pending.
 """
 
 from __future__ import annotations
 
+import collections
 import enum
 import logging
 import math
@@ -24,19 +31,27 @@ from typing import Any, cast
 
 import numpy as np
 
+from .blackbox import BlackBox
 from .config import ControllerConfig, RunConfig
 from .controllers import REGISTRY, Controller, Measurement, make_controller
 from .controllers.lean import LeanController, lean
 from .estimate import EstimateStage
 from .interfaces import Clock, Monitor, ReferenceSource, Session
+from .join import HoldMeasured, Joined
 from .pacing import OverrunMonitor, Pacer
 from .reactions import Reaction, reaction_for
 from .reading import POLL_S, Reader
 from .record import CycleRecord
+from .requests import Inbox, Request
 from .safety import INTERNAL_ERROR, Fault, Safety
+from .setpoints import Limits
 from .telemetry import Ring
 from .timing import LoopStats, apply_rt_settings, restore_rt_settings
 from .trajectory import Trajectory
+
+# request kinds applied before the reference is sampled (they change what is tracked), and after
+REFERENCE_REQUESTS = ("reference", "setpoint")
+CONTROLLER_REQUESTS = ("swap",)
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +108,18 @@ class ControlLoop:
         self.stats = LoopStats()
         self.overruns = OverrunMonitor(lc.overrun_warn_rate, lc.overrun_warn_streak)
         self.ring = Ring(self.n, ring_capacity)
-        self.traj: ReferenceSource = Trajectory(run.case.reference, self.n, self.T)
+        # the run's motion (the case, or a hold of the measured pose) and what the loop samples:
+        # the motion joined from the measured state at each begin, or an operator's source
+        self.motion: ReferenceSource = HoldMeasured(self.n) if run.case.reference.type == "hold_measured" \
+            else Trajectory(run.case.reference, self.n, self.T)
+        self.traj: ReferenceSource = self.motion
+        sp = run.setpoints
+        self.join_limits = Limits.of(run.robot.joints, sp)
+        self.join_tolerance = (math.radians(sp.join_tolerance_deg), math.radians(sp.join_tolerance_deg_s))
+        self.t_begin = 0.0                       # loop time the motion last started (metrics after 1 s count from it)
+        self.ref_t0 = 0.0                        # the reference is sampled at rec.t - ref_t0 (the motion's clock)
+        self._joining: Joined | None = None      # the transition from the measured state, while it runs
+        self._begun = False
         # Drives whose sample is one period old when read (the SYNC / command that applies the
         # torque samples the encoder) show a torque one call later: the TDE pairs across it.
         self.feedback_delay = max((d.feedback_delay for d in drivers), default=0)
@@ -113,8 +139,11 @@ class ControlLoop:
         self.reaction: Reaction | None = None
         self.safe_since_cycle: int | None = None
         self._fault_cycle: int | None = None
-        self._pending_swap: tuple[ControllerConfig, Controller | LeanController] | None = None
-        self._requests: list = []
+        self.inbox = Inbox()                     # swaps, reference switches, setpoints (cdr_rt.requests)
+        self._calls: list[tuple[Callable[[], Any], Future]] = []     # reset and other blocking calls
+        # what happened in the control thread that a record should hold (kind, detail, data): the
+        # daemon's supervisor takes them off this thread and records them
+        self.events: collections.deque = collections.deque(maxlen=1000)
         self.swaps = 0
         self.swap_cycle: int | None = None
         self._stop = threading.Event()
@@ -130,9 +159,14 @@ class ControlLoop:
         self.sync_start: float | None = None
         self._remote_sync: list = []             # buses whose SYNC producer runs on a clock of its own
         self._bus_joints = [(io, [(self.drivers.index(d), d) for d in io.drivers]) for io in buses.values()]
-        self._pending_reference: ReferenceSource | None = None
         self._nan = np.full(self.n, np.nan)
         self.ios = list(buses.values())
+        self.blackbox = BlackBox([j.name for j in run.robot.joints], list(buses), self.T,
+                                 deadlines=[d.drive_timeout().seconds for d in drivers],
+                                 joint_bus=[list(buses).index(j.bus) for j in run.robot.joints])
+        self.black_boxes: list[tuple[Fault, np.ndarray]] = []     # one frozen window per fault (the last 10)
+        self._freeze = False
+        self._sent = self.blackbox.frames_out
         # simulated robots that do work in this thread when it reads (sim_bus's in-process pump):
         # that work is the drives' and the plant's, not the host's, and the statistics keep it apart
         sims = (getattr(io.bus, "simulator", None) for io in self.ios)
@@ -265,11 +299,15 @@ class ControlLoop:
         return phase
 
     def begin(self, now: float | None = None) -> None:
-        """Anchor the schedule and start the controller from the measured state (bumpless)."""
+        """Anchor the schedule, start the reference from the measured state (joining the run's
+        motion, cdr_rt.join) and the controller from it (bumpless). The loop's clock goes on from
+        where it was: cycle 0 only at the first begin."""
         now = self.clock.now() if now is None else now
         self.session.poll()
         rec = self.rec
         q = np.array([d.feedback.position for d in self.drivers], dtype=float)
+        v = np.array([d.feedback.velocity for d in self.drivers], dtype=float)
+        v = np.where(np.isfinite(v), v, 0.0)     # the drive's velocity where it reports one
         stamps = np.array([d.feedback.sample_time for d in self.drivers], dtype=float)
         rec.q[:], rec.qd[:], rec.qdd[:] = q, 0.0, 0.0
         rec.q_raw[:], rec.stamp[:], rec.stale[:] = q, stamps, 0
@@ -279,18 +317,75 @@ class ControlLoop:
         if start is None and (self._drive_timed_feedback or self._remote_sync):
             start = self._feedback_phase()
             now = self.clock.now()
-        self.pacer.anchor(now, start)
-        rec.k = 0
-        self.traj.reset()
-        rec.ref = self.safety.clamp_reference(self.traj.sample(0.0))
+        k = rec.k if self._begun else 0
+        self._begun = True
+        self.pacer.anchor(now, start, k)
+        rec.k, rec.t = k, k * self.T
+        self.t_begin = rec.t
+        self._start_reference(rec, q, v)
+        rec.ref = self.safety.clamp_reference(self.traj.sample(rec.t - self.ref_t0))
         self.tau[:] = 0.0
         rec.tau[:] = 0.0
         self.ctrl.reset(Measurement(q, rec.qd, rec.qdd, self.tau.copy()), rec.ref, self.tau.copy())
         self._to(LoopState.RUNNING)
 
+    def _start_reference(self, rec: CycleRecord, q: np.ndarray, v: np.ndarray) -> None:
+        """From the measured state: the run's motion joined over a transition, a hold of the pose,
+        or (an operator's source: setpoints, a trajectory) that source's own restart, which holds
+        where the robot is until it is told more (it never resumes a command given before a fault)."""
+        src = self.traj
+        self._joining, self.ref_t0 = None, 0.0
+        if src is not self.motion and not isinstance(src, (Joined, HoldMeasured)):
+            rec.qd[:] = v                        # the operator's source restarts from the measured state
+            src.reset()
+            rec.qd[:] = 0.0
+            self._event("reference", f"{type(src).__name__} restarted at the measured pose {_deg(q)} deg",
+                        {"q_deg": np.degrees(q).tolist()})
+            return
+        if isinstance(self.motion, HoldMeasured):
+            self.motion.hold(q)
+            self.traj = self.motion
+            self._event("reference", f"holding the measured pose {_deg(q)} deg", {"hold_deg": np.degrees(q).tolist()})
+            return
+        joined = Joined(self.motion, self.join_limits, self.T, self.join_tolerance,
+                        name=f"case {self.run_cfg.case.name}")
+        try:
+            plan = joined.start(rec.t, q, v)
+        except ValueError as exc:           # no transition within the limits: hold instead
+            log.error("%s; holding the measured pose", exc)
+            hold = HoldMeasured(self.n)
+            hold.hold(q)
+            self.traj = hold
+            self._event("reference", f"{exc}; holding the measured pose", {"hold_deg": np.degrees(q).tolist()})
+            return
+        if not plan["transition"]:
+            self.traj, self.ref_t0 = self.motion, rec.t
+            return
+        self.traj, self._joining = joined, joined
+        self.t_begin = joined.t_join            # "after 1 s" of the motion, as in a study
+        self._event("transition", f"from {_deg(q)} deg to the {joined.name}'s start {_deg(joined.q_to)} deg "
+                    f"over {plan['duration_s']:.3f} s; the case's clock starts at the join", plan)
+        log.info("reference: a %.3f s transition from %s deg to the %s's start, then the case",
+                 plan["duration_s"], _deg(q), joined.name)
+
+    def _joined(self, rec: CycleRecord) -> None:
+        """The transition ended: the motion from its t = 0, on the loop's grid."""
+        joined = self._joining
+        assert joined is not None               # called only while a transition runs
+        self._joining = None
+        self.traj, self.ref_t0 = self.motion, joined.t_join
+        self._event("joined", f"the {joined.name} starts at t = {joined.t_join:.3f} s", {"t_join": joined.t_join})
+
+    def _event(self, kind: str, detail: str, data: dict | None = None) -> None:
+        """Something a record should hold, queued for the daemon (never I/O in this thread)."""
+        self.events.append((kind, detail, {"t": self.rec.t, "cycle": self.rec.k, **(data or {})}))
+
     def stop(self) -> None:
-        """Safe stop: every protocol's safe state, drives disabled."""
+        """Safe stop: every protocol's safe state, drives disabled; nothing pending is applied later."""
         self._stop.set()
+        self.inbox.drop_all("the loop stopped")
+        for _, fut in self._calls:
+            fut.cancel()
         if self._state is not LoopState.STOPPED:
             self.session.shutdown(self.drivers)
             for io in self.buses.values():
@@ -302,14 +397,38 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ requests from other threads
     def call_in_loop(self, fn: Callable[[], Any]) -> Future:
-        """Run fn in the control thread at the next cycle boundary (reset, anything that sends)."""
+        """Run fn in the control thread at the next cycle boundary (reset, anything that sends).
+        A caller that gives up cancels the future: a cancelled call is never run."""
         fut: Future = Future()
-        self._requests.append((fn, fut))
+        self._calls.append((fn, fut))
         return fut
 
-    def _serve_requests(self) -> None:
-        while self._requests:
-            fn, fut = self._requests.pop(0)
+    def submit(self, req: Request, supersede: bool = False) -> Request:
+        """Queue a request for the next cycle boundary (cdr_rt.requests); refused at once if the
+        loop is faulted or not running, so a "no" is never applied later."""
+        why = self.refusal()
+        if why is not None:
+            req.drop(why)
+            return req
+        self.inbox.put(req, supersede)
+        if self.refusal() is not None:          # faulted meanwhile: the loop may not see it pending
+            self.inbox.drop_all(f"the loop is {self.refusal()}")
+        return req
+
+    def refusal(self) -> str | None:
+        """Why a request would be refused now, or None."""
+        f = self.safety.fault
+        if f is not None:
+            return f"faulted ({f.cause}); `cdr-rt reset-fault` first"
+        if self._state is not LoopState.RUNNING:
+            return f"{self._state.value}, not running"
+        return None
+
+    def _serve_calls(self) -> None:
+        while self._calls:
+            fn, fut = self._calls.pop(0)
+            if not fut.set_running_or_notify_cancel():
+                continue                          # its caller gave up: it never runs
             try:
                 fut.set_result(fn())
             except Exception as exc:  # the caller gets the error; the loop goes on
@@ -317,10 +436,14 @@ class ControlLoop:
         # a request may have blocked (a reset's bring-up): continue the schedule from now
         self.pacer.resume(self.rec.k)
 
+    def _apply(self, rec: CycleRecord, kinds: tuple[str, ...]) -> None:
+        for req in self.inbox.take(kinds):
+            req.run(rec)
+
     # ------------------------------------------------------------------ one cycle
     def cycle(self) -> None:
-        if self._requests:
-            self._serve_requests()
+        if self._calls:
+            self._serve_calls()
         rec = self.rec
         self.pacer.wait(rec)                                       # wait
         sims = self._sims
@@ -350,15 +473,18 @@ class ControlLoop:
         # the law (Safety.state_ok, .torque_ok); anything else takes the stages that clamp and diagnose
         fast = safety.fast
         if safety.fault is None:                                   # control
-            if self._pending_reference is not None:
-                self._switch_reference(rec)
-            ref = self.traj.sample(rec.t)
+            if self.inbox.pending:
+                self._apply(rec, REFERENCE_REQUESTS)
+            if self._joining is not None and rec.t >= self._joining.t_join - 0.5 * self.T:
+                self._joined(rec)
+            ref = self.traj.sample(rec.t - self.ref_t0)
             if not (fast and safety.state_ok(rec.q, rec.qd, ref)):
                 ref = safety.clamp_reference(ref)
                 safety.check_state(rec.q, rec.qd, ref, rec.k, rec.t)
             rec.ref = ref
         if safety.fault is None:
-            self._apply_swap(rec)
+            if self.inbox.pending:
+                self._apply(rec, CONTROLLER_REQUESTS)
             ctrl = self.ctrl
             rec.tau_cmd[:] = ctrl.update(Measurement(rec.q, rec.qd, rec.qdd, self.tau, rec.hold), rec.ref)
             tau: np.ndarray | None = safety.torque_ok(ctrl, rec.tau_cmd) \
@@ -367,6 +493,8 @@ class ControlLoop:
                 safety.check_controller(ctrl, rec.k, rec.t)
                 tau = safety.limit_torque(rec.tau_cmd, rec.k, rec.t)
         if safety.fault is not None:
+            if self.inbox.pending:               # nothing asked before the fault is applied after it
+                self.inbox.drop_all(f"the loop faulted ({safety.fault.cause})")
             tau = self._react(rec)
         t_write = time.perf_counter()
         if tau is not None:                                        # write
@@ -388,8 +516,10 @@ class ControlLoop:
 
     def _write(self, tau: np.ndarray) -> None:
         taus = tau.tolist()
-        for io, joints in self._bus_joints:
+        sent = self._sent
+        for b, (io, joints) in enumerate(self._bus_joints):
             frames = [m for i, d in joints for m in d.command(taus[i])]
+            sent[b] = len(frames)
             if not io.send(frames):
                 self.ratelog("send", self.rec.woke, logging.ERROR, "bus %s: send failed: %s", io.name, io.last_error)
             io.sync()
@@ -404,6 +534,7 @@ class ControlLoop:
             self.reaction.start(self, rec)
             if self._state is not LoopState.FAULTED:
                 self._to(LoopState.FAULTED)
+            self._freeze = True
             for cb in self.on_fault:
                 cb(fault)
         return self.reaction.torque(self, rec)
@@ -422,13 +553,15 @@ class ControlLoop:
                 self.reaction.start(self, self.rec)
             except Exception:  # best effort: the drives' own watchdogs are the last line
                 log.exception("safe state after a failed cycle")
+            self._freeze = True
             for cb in self.on_fault:
                 cb(cast(Fault, self.safety.fault))   # just tripped
         if self._state is not LoopState.STOPPED:
             self._state = LoopState.FAULTED
 
     def reset_fault(self) -> str:
-        """Explicit reset: re-enable the drives and restart the controller bumplessly from rest."""
+        """Explicit reset: re-enable the drives and restart from the measured state (begin): the
+        reference joins the run's motion from where the robot stands, the controller starts bumplessly."""
         if self.safety.fault is None:
             return "no fault latched"
         cause = self.safety.fault.cause
@@ -453,35 +586,33 @@ class ControlLoop:
         return f"reset {cause}"
 
     # ------------------------------------------------------------------ references
-    def set_reference(self, source) -> None:
-        """Follow another reference source from the next cycle (setpoints, a trajectory file). A
+    def set_reference(self, source: ReferenceSource, what: str = "") -> Request:
+        """Follow another reference source (setpoints, a trajectory file) from the next cycle
+        boundary; the request is applied there, or dropped (faulted, stopped, superseded). A
         source has `sample(t) -> Reference` and `reset()`; `start(rec)` is called at the switch
         with the present cycle record, so it can start from where the robot is (bumpless)."""
-        self._pending_reference = source
+        return self.submit(Request("reference", lambda rec: self._switch_reference(rec, source),
+                                   what or f"follow {type(source).__name__}"), supersede=True)
 
-    def _switch_reference(self, rec: CycleRecord) -> None:
-        source, self._pending_reference = self._pending_reference, None
-        assert source is not None                # called only with a reference pending
+    def _switch_reference(self, rec: CycleRecord, source: ReferenceSource) -> dict:
         start = getattr(source, "start", None)
         if start is not None:
             start(rec)
-        self.traj = source
+        self.traj, self.ref_t0, self._joining = source, 0.0, None
         log.info("reference source: %s from t=%.3f s", type(source).__name__, rec.t)
+        return {"source": type(source).__name__, "t": rec.t}
 
     # ------------------------------------------------------------------ swaps
-    def request_swap(self, cfg: ControllerConfig) -> None:
-        """Build (off the control thread) and queue a controller; it switches at the next cycle boundary."""
+    def request_swap(self, cfg: ControllerConfig, what: str = "") -> Request:
+        """Build (off the control thread) and queue a controller; it switches at the next cycle
+        boundary, or the request is dropped (faulted, stopped, superseded): wait on it for the answer."""
         if cfg.type not in REGISTRY:
             raise ValueError(f"unknown controller type {cfg.type!r}")
         ctrl = self._make(cfg)
-        self._pending_swap = (cfg, ctrl)
+        return self.submit(Request("swap", lambda rec: self._swap(rec, cfg, ctrl), what or f"swap to {cfg.type}"),
+                           supersede=True)
 
-    def _apply_swap(self, rec: CycleRecord) -> None:
-        pending = self._pending_swap
-        if pending is None:
-            return
-        self._pending_swap = None
-        cfg, ctrl = pending
+    def _swap(self, rec: CycleRecord, cfg: ControllerConfig, ctrl: Controller | LeanController) -> dict:
         if cfg.estimation != self.controller_cfg.estimation:
             self.estimate.rebuild(cfg.estimation, ctrl.p.get("mbar"), rec)
         # Bumpless: the new controller starts from the measured state and the last torque.
@@ -490,6 +621,7 @@ class ControlLoop:
         self.swaps += 1
         self.swap_cycle = rec.k
         log.info("controller swapped to %s at cycle %d", cfg.type, rec.k)
+        return {"controller": cfg.type}
 
     # ------------------------------------------------------------------ record stage
     def _record(self, rec: CycleRecord) -> None:
@@ -505,13 +637,23 @@ class ControlLoop:
         if self._state is LoopState.RUNNING:
             self._metrics(rec, e)
         self._telemetry(rec, e)
+        bb = self.blackbox
+        for b, io in enumerate(self.ios):
+            bb.received[b] = io.received
+        bb.write(rec)
+        if self._freeze:                        # the cycle that latched a fault: keep its window
+            self._freeze = False
+            f = self.safety.fault
+            if f is not None:
+                self.black_boxes = [*self.black_boxes[-9:], (f, self.blackbox.freeze())]
+                self._event("black_box", str(f), {"cause": f.cause})
 
     def _metrics(self, rec: CycleRecord, e: np.ndarray) -> None:
         ae = np.abs(e)
         self.err_sum2 += e * e
         self.err_n += 1
         np.maximum(self.err_max, ae, out=self.err_max)
-        if rec.t >= 1.0:
+        if rec.t - self.t_begin >= 1.0:
             self.err_sum2_after += e * e
             self.err_n_after += 1
             np.maximum(self.err_max_after, ae, out=self.err_max_after)
@@ -592,6 +734,18 @@ class ControlLoop:
         finally:
             restore_rt_settings(self.run_cfg.loop)
 
+    def reference_status(self) -> dict[str, Any]:
+        """What the loop tracks: the transition to the motion, the motion (on its own clock), a
+        hold, or an operator's source."""
+        t = self.rec.t
+        if self._joining is not None:
+            return self._joining.status(t)
+        src = self.traj
+        if src is self.motion and not isinstance(src, HoldMeasured):
+            return {"source": f"case {self.run_cfg.case.name}", "joining": False, "motion_time_s": t - self.ref_t0}
+        sub = getattr(src, "status", None)
+        return sub() if sub is not None else {"source": type(src).__name__}
+
     def status(self) -> dict[str, Any]:
         latest = self.ring.latest()
         s: dict[str, Any] = {"state": self._state.value, "cycle": self.rec.k, "time": self.rec.k * self.T,
@@ -602,7 +756,7 @@ class ControlLoop:
                       "reads_past_next_sync": self.reader.ahead, "sample_count_corrections": self.reader.relabelled,
                       "extrapolated": self.estimate.extrapolated, "reseeded": self.estimate.reseeded,
                       "sync": self.schedule},
-             "safety": self.safety.counters(), "swaps": self.swaps,
+             "safety": self.safety.counters(), "swaps": self.swaps, "reference": self.reference_status(),
              "monitors": {type(m).__name__: m.status() for m in self.monitors},
              "buses": {name: {"received": io.received, "unowned": io.unowned, "rejected": io.rejected,
                               "send_errors": io.send_errors, "error_frames": io.error_frames}
@@ -614,6 +768,10 @@ class ControlLoop:
             s["tau"] = [latest[idx[f"tau{j}"]] for j in range(self.n)]
             s["gain"] = [latest[idx[f"gain{j}"]] for j in range(self.n)]
         return s
+
+
+def _deg(q: np.ndarray) -> str:
+    return "/".join(f"{x:.2f}" for x in np.degrees(q))
 
 
 __all__ = ["ControlLoop", "LoopState", "RateLimitedLog"]

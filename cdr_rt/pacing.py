@@ -80,16 +80,18 @@ class Pacer:
         self.t0 = 0.0
         self.synced = False                   # anchored to a SYNC the loop does not produce
 
-    def anchor(self, now: float, sync_start: float | None = None) -> float:
-        """Start the schedule at cycle 0: now, or the first SYNC after now plus the read offset."""
+    def anchor(self, now: float, sync_start: float | None = None, k: int = 0) -> float:
+        """Schedule cycle k (0 at the first start; the cycle reached, after a reset) at now, or at
+        the first SYNC after now plus the read offset. Returns when cycle k is due."""
         if sync_start is None:
             self.synced = False
-            self.t0 = now
+            first = now
         else:
             self.synced = True
             n = max(0, math.ceil((now - sync_start - self.read_offset) / self.T - 1e-9))
-            self.t0 = sync_start + n * self.T + self.read_offset
-        return self.t0
+            first = sync_start + n * self.T + self.read_offset
+        self.t0 = first - k * self.T
+        return first
 
     def resume(self, k: int) -> None:
         """Continue the schedule at cycle k from now (after a blocking request in the loop thread)."""

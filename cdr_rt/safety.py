@@ -65,8 +65,8 @@ class Safety:
         rate = [l.torque_rate if l.torque_rate is not None else math.inf for l in lim]
         self.dtau_max = np.array(rate) * period
         self._rate_limits = bool(np.isfinite(self.dtau_max).any())
-        self.q_min = np.radians([l.position_min_deg for l in lim])
-        self.q_max = np.radians([l.position_max_deg for l in lim])
+        self.q_min = np.radians([l.lower_deg for l in lim])
+        self.q_max = np.radians([l.upper_deg for l in lim])
         margin = np.radians([l.soft_margin_deg for l in lim])
         self.soft_min, self.soft_max = self.q_min + margin, self.q_max - margin
         self.qd_max = np.radians([l.velocity_deg_s for l in lim])

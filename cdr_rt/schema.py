@@ -69,6 +69,7 @@ class ConfigError(Exception):
 
 
 Lines = dict[tuple, int]
+_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
 
 
 @dataclass
@@ -86,6 +87,14 @@ class Ctx:
         shown = f"{self.prefix}[{key}]" if isinstance(key, int) else (
             f"{self.prefix}.{key}" if self.prefix else str(key))
         return Ctx(self.file, self.lines, self.local + (key,), shown, self.n_joints, self.issues)
+
+    def at(self, dotted: str) -> Ctx:
+        """The context of a dotted key path below this one ('joints[1].driver.node_id'): a check
+        across fields names the field that is wrong, at its own line."""
+        ctx = self
+        for name, index in _PART.findall(dotted):
+            ctx = ctx.child(int(index) if index else name)
+        return ctx
 
     def line(self) -> int | None:
         path = self.local
@@ -437,7 +446,7 @@ def build(cls: type, data: Any, ctx: Ctx) -> Any:
     check = getattr(obj, "check", None)
     if check is not None:
         before = len(ctx.issues)
-        check(lambda key, msg: ctx.child(key).error(msg) if key else ctx.error(msg))
+        check(lambda key, msg: ctx.at(key).error(msg) if key else ctx.error(msg))
         if len(ctx.issues) > before:
             return _FAIL
     return obj

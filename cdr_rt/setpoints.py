@@ -13,7 +13,6 @@ check it against the robot, and hand the loop a source (`loop.set_reference`).
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 
 from .config.setpoints import SetpointConfig, TrajectoryConfig
 from .controllers import Reference
+from .requests import Request
 from .schema import ConfigError, Ctx, build, load_yaml
 
 # ------------------------------------------------------------------ the limiter
@@ -43,8 +43,8 @@ class Limits:
         """The robot file's soft position limits and velocity limits, and the setpoint section's."""
         lim = [j.limits for j in joints]
         margin = np.radians([x.soft_margin_deg for x in lim])
-        q_min = np.radians([x.position_min_deg for x in lim]) + margin
-        q_max = np.radians([x.position_max_deg for x in lim]) - margin
+        q_min = np.radians([x.lower_deg for x in lim]) + margin
+        q_max = np.radians([x.upper_deg for x in lim]) - margin
         v_max = np.minimum(np.radians(cfg.velocity_deg_s), np.radians([x.velocity_deg_s for x in lim]))
         return cls(q_min, q_max, v_max, np.radians(np.asarray(cfg.acceleration_deg_s2, dtype=float)),
                    float(cfg.approach_gain))
@@ -123,10 +123,12 @@ class _Shaped:
         return t - prev if prev is not None and t > prev else self.period
 
     def _restart_at_rest(self) -> np.ndarray:
-        """After a fault reset the loop restarts its clock at 0 and the robot is where it stopped:
-        start again from the measured position at rest (the cycle record holds it by then)."""
-        q = np.asarray(self._rec.q, dtype=float).copy() if self._rec is not None else self.shaper.q.copy()
-        self.shaper.start(q, np.zeros_like(q))
+        """After a fault reset the robot is where it stopped: start again from the measured position
+        and velocity (the cycle record holds them by then; the shaper brakes the velocity) and hold."""
+        rec = self._rec
+        q = np.asarray(rec.q, dtype=float).copy() if rec is not None else self.shaper.q.copy()
+        v = np.asarray(rec.qd, dtype=float).copy() if rec is not None else np.zeros_like(q)
+        self.shaper.start(q, v)
         self._t_prev = None
         return self.shaper.q.copy()
 
@@ -445,19 +447,24 @@ class SetpointCommands:
         lim = self.limits
         clamped = [self.names[i] for i in range(len(q)) if mask[i] and not lim.q_min[i] <= q[i] <= lim.q_max[i]]
         src = self.setpoints
+        what = "setpoint " + ", ".join(f"{self.names[i]}={math.degrees(q[i]):.3f}" for i in range(len(q)) if mask[i])
         if src is None or loop.traj is not src:
             src = SetpointSource(lim, loop.T, self.run.setpoints.timeout_s)
             src.push(q, mask, dq, ddq)
             # joints not named keep the present reference: the source starts its target there
+            done = daemon.answer(loop.set_reference(src, what=f"follow setpoints: {what}"), 2.0)
+            if not done.applied:
+                return done.answer()
             self.setpoints = src
-            if not self._switch(loop, src):
-                return {"ok": False, "error": "not switched to setpoints (the loop is faulted or not running)"}
-        else:
-            src.push(q, mask, dq, ddq)
-        return {"ok": True, "target_deg": {self.names[i]: math.degrees(float(np.clip(q[i], lim.q_min[i],
-                                                                                     lim.q_max[i])))
-                                           for i in range(len(q)) if mask[i]},
-                "clamped": clamped, "joints": self.names, "limits": self._limits_reply()}
+        else:   # into the source the loop follows, in the control thread at the next cycle boundary
+            done = daemon.answer(loop.submit(Request("setpoint", lambda rec: {"setpoint": src.push(q, mask, dq, ddq)},
+                                                    what)), 2.0)
+            if not done.applied:
+                return done.answer()
+        target = {self.names[i]: math.degrees(float(np.clip(q[i], lim.q_min[i], lim.q_max[i])))
+                  for i in range(len(q)) if mask[i]}
+        return {"ok": True, "applied": True, "cycle": done.cycle, "target_deg": target, "clamped": clamped,
+                "joints": self.names, "limits": self._limits_reply()}
 
     def trajectory(self, daemon, req: dict) -> dict:
         loop = daemon.loop
@@ -474,19 +481,13 @@ class SetpointCommands:
         if why:
             return {"ok": False, "error": why}
         src = TrajectorySource(w, self.limits, loop.T)
-        if not self._switch(loop, src):
-            return {"ok": False, "error": "not switched to the trajectory (the loop is faulted or not running)"}
+        done = daemon.answer(loop.set_reference(src, what=f"follow the trajectory {w.source}"), 2.0)
+        if not done.applied:
+            return done.answer()
         self.setpoints = None
         assert src.path is not None              # the loop started it at the switch
-        return {"ok": True, "file": w.source, "waypoints": len(w.t), "duration_s": src.path.duration,
-                "limits": self._limits_reply()}
-
-    def _switch(self, loop, src) -> bool:
-        loop.set_reference(src)
-        deadline = time.monotonic() + 2.0
-        while loop.traj is not src and time.monotonic() < deadline and loop.safety.fault is None:
-            time.sleep(0.002)
-        return loop.traj is src
+        return {"ok": True, "applied": True, "cycle": done.cycle, "file": w.source, "waypoints": len(w.t),
+                "duration_s": src.path.duration, "limits": self._limits_reply()}
 
     def _limits_reply(self) -> dict:
         lim = self.limits

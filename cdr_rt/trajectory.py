@@ -25,8 +25,9 @@ class PrefilterConfig:
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    type: Literal["smooth", "triangle", "square", "sine", "hold", "step"] = spec(
-        "smooth", doc="smooth: offset + A(1 - cos(2 pi t / P)) (case 1)")
+    type: Literal["smooth", "triangle", "square", "sine", "hold", "step", "hold_measured"] = spec(
+        "smooth", doc="smooth: offset + A(1 - cos(2 pi t / P)) (case 1); hold: the offset; hold_measured: the pose "
+                      "the robot stands at when the loop starts, and after each reset (a run without a case)")
     amplitude_deg: Vec = spec(20.0, doc="amplitude A per joint [deg]")
     offset_deg: Vec = spec(0.0, doc="offset per joint [deg]")
     period: Vec = spec(4.0, positive(), doc="period P per joint [s]")

@@ -168,6 +168,8 @@ def test_jog_catches_a_wrong_direction_or_gear_ratio(tmp_path, protocol, case):
     edits = JOG_CASES[case]
     if protocol == "mit":
         edits = tuple((a.replace("10.0", "4.0"), b.replace("5.0", "2.0")) for a, b in edits)
+    if protocol == "odrive" and case == "gear_ratio":     # the wrong file must still be valid: its drive
+        edits += (("current_limit: 70.0", "current_limit: 140.0"),)   # gives the torque limit at half the gear
     wrong = variant(true, case, edits)
     with true_robot(true) as sim, Rig.open(wrong, lockstep=True) as rig:
         enabled: list = []

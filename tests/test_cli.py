@@ -192,8 +192,10 @@ def test_config_errors_are_one_line_per_issue(capsys, files):
     """A configuration gets every problem at once, like `cdr-rt check`: one `error: file:line: key:` line each."""
     assert main(["run", str(files / "notconfig.yaml")]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 4 and all(line.startswith(f"error: {files / 'notconfig.yaml'}") for line in err)
+    # the unknown key, and the two sections a run needs (a run without a case holds the measured pose)
+    assert len(err) == 3 and all(line.startswith(f"error: {files / 'notconfig.yaml'}") for line in err)
     assert any(":1: x: unknown key" in line for line in err)
+    assert [line.split(": ")[2] for line in err[1:]] == ["robot", "controller"]
 
 
 def test_hints_name_the_close_match(capsys, files):

@@ -85,7 +85,8 @@ def test_faults_from_the_run_file_are_injected_and_recorded(tmp_path):
     rec, summ = tmp_path / "r.mcap", tmp_path / "s.json"
     p = subprocess.run([sys.executable, "-m", "cdr_rt.cli", "run", str(run), "--duration", "1.0", "--record", str(rec),
                         "--json", str(summ)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
+    assert p.returncode == 3, p.stderr              # ended with the fault latched (docs/cli.md)
+    assert p.stderr.splitlines()[-1].startswith("cdr-rt: the run ended FAULTED"), p.stderr
     faults = json.loads(summ.read_text())["faults"]
     assert faults and faults[0]["cause"] == "driver_fault" and faults[0]["joint"] == "elbow"
     _, events = read_states(rec)

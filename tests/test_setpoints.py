@@ -175,8 +175,8 @@ def test_after_a_fault_reset_the_source_holds_where_the_robot_is():
     position and drops a setpoint sent while faulted (motion resumes on a new command only)."""
     lim = Limits(np.radians([-100.0] * 2), np.radians([100.0] * 2), np.radians([60.0] * 2),
                  np.radians([240.0] * 2), 20.0)
-    rec = types.SimpleNamespace(q=np.zeros(2), t=5.0, ref=types.SimpleNamespace(q=np.zeros(2), dq=np.zeros(2),
-                                                                                  ddq=np.zeros(2)))
+    ref = types.SimpleNamespace(q=np.zeros(2), dq=np.zeros(2), ddq=np.zeros(2))
+    rec = types.SimpleNamespace(q=np.zeros(2), qd=np.zeros(2), t=5.0, ref=ref)
     src = SetpointSource(lim, 0.001, 0.5)
     src.start(rec)
     src.push(np.radians([50.0, 50.0]))

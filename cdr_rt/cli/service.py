@@ -66,11 +66,14 @@ def run(args: argparse.Namespace) -> int:
         daemon.shutdown_hooks.append(lambda d: canlog.close())
     listener = queue_logging(args.log_level.upper())
     try:
-        return daemon.main()
+        code = daemon.main()
     finally:
         listener.stop()
         if live is not None:
             live.close()          # (the daemon closed it already, unless it failed before the launch)
+    if daemon.final_line:         # the last line, after every log record: what the exit code says
+        print(daemon.final_line, file=sys.stderr, flush=True)
+    return code
 
 
 def _ask(args: argparse.Namespace, msg: dict) -> tuple[dict, str]:
@@ -105,7 +108,14 @@ def client(cmd: str):
         msg: dict = {"cmd": cmd}
         if cmd == "swap":
             msg["file"] = str(expect_kind(args.file, "controller").resolve())
+        box = output_file(getattr(args, "black_box", None))
+        if box is not None:
+            msg["black_box"] = "full"
         reply, sock = _ask(args, msg)
+        if box is not None:
+            boxes = reply.pop("black_boxes", [])
+            box.write_text(json.dumps(boxes, indent=1))
+            print(f"black box: {len(boxes)} fault window(s), every cycle, written to {box}", file=sys.stderr)
         if args.json:
             print(json.dumps(reply, indent=1))
         elif cmd == "status" and reply.get("ok", True):
@@ -157,6 +167,9 @@ def register(sub) -> None:
         p.add_argument("--json", action="store_true", help="print the daemon's raw reply as JSON")
 
     p = add_command(sub, "status", client("status"), "the running daemon's status (readable; --json for all)")
+    p.add_argument("--black-box", default=None, metavar="FILE.json",
+                   help="write every fault's black box (each cycle of the seconds before it: wake delay, cycle "
+                        "time, feedback age per joint, frames per bus, torque) to FILE")
     socket_arg(p)
     p = add_command(sub, "swap", client("swap"), "swap the running controller for the one in FILE (bumpless)")
     p.add_argument("file", metavar="CONTROLLER.yaml", help="controller file, validated before the swap")

@@ -60,6 +60,36 @@ def _fault(f: Any) -> str:
     return s
 
 
+def _reference(r: Any) -> str:
+    """What the loop tracks: the transition from where the robot stood, the case, a hold, setpoints."""
+    if not isinstance(r, dict):
+        return ""
+    s = str(r.get("source", "?"))
+    if r.get("joining"):
+        frm, to = r.get("transition_from_deg"), r.get("transition_to_deg")
+        s += (f", joining from {'/'.join(_num(x, '.2f') for x in frm or [])} deg to its start "
+              f"{'/'.join(_num(x, '.2f') for x in to or [])} deg (joins in {_num(r.get('joins_in_s'), '.2f')} s)")
+    elif _finite(r.get("motion_time_s")):
+        s += f", at its t = {_num(r['motion_time_s'], '.2f')} s"
+    if isinstance(r.get("hold_deg"), list):
+        s += f" at {'/'.join(_num(x, '.2f') for x in r['hold_deg'])} deg"
+    return s
+
+
+def _black_box(bb: Any) -> str:
+    """The newest fault's black box, in one line: worst wake, command gaps, oldest feedback, verdict
+    (`cdr-rt status --black-box` prints every cycle)."""
+    d = bb.get("digest") if isinstance(bb, dict) else None
+    if not isinstance(d, dict):
+        return ""
+    gaps = ", ".join(f"{b} {_num(g, '.1f')} ms" for b, g in (d.get("command_gap_max_ms") or {}).items())
+    ages = ", ".join(f"{j} {_num(a, '.1f')} ms" for j, a in (d.get("feedback_age_max_ms") or {}).items())
+    s = (f"the {_num(bb.get('window_s'), '.2f')} s before it: longest wake delay "
+         f"{_num(d.get('wake_delay_max_ms'), '.1f')} ms, longest gap between commands {gaps}, oldest feedback {ages}")
+    verdict = _get(d, "evidence", "verdict")
+    return s + (f"; {verdict}" if verdict else "")
+
+
 def _row(label: str, values: Any, fmt: str, lw: int, width: int) -> str | None:
     if not isinstance(values, (list, tuple)) or not values:
         return None
@@ -86,6 +116,12 @@ def format_status(st: dict, socket: str | None = None) -> str:
         head.append(f"{st['swaps']} swap{'s' * (st['swaps'] != 1)}")
     lines.append("state:   " + ", ".join(head))
     lines.append("fault:   " + _fault(st.get("fault")))
+    bb = _black_box(st.get("black_box"))
+    if bb:
+        lines.append("black box: " + bb)
+    ref = _reference(st.get("reference"))
+    if ref:
+        lines.append("reference: " + ref)
 
     tr: dict[str, Any] = st["tracking"] if isinstance(st.get("tracking"), dict) else {}
     per_joint: list[tuple[str, Any, str]] = [

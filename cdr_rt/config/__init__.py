@@ -37,7 +37,7 @@ from ..schema import (
     spec,
 )
 from ..trajectory import ReferenceConfig
-from .drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions
+from .drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions, protocol_range_issues
 from .plant import (
     ActuatorConfig,
     CableConfig,
@@ -74,18 +74,41 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class JointLimits:
+    """A joint's limits, every one stated by the robot file or a documented default: position limits
+    are never invented (a joint without them says `continuous: true`)."""
+
     torque: float = spec(REQUIRED, positive(), doc="torque clamp at the joint [N m]")
     torque_rate: float | None = spec(None, positive(), doc="torque rate limit [N m/s], null = off")
-    position_min_deg: float = spec(-180.0, doc="hard lower position limit [deg]")
-    position_max_deg: float = spec(180.0, doc="hard upper position limit [deg]")
+    position_min_deg: float | None = spec(None, doc="hard lower position limit [deg]: required, unless continuous")
+    position_max_deg: float | None = spec(None, doc="hard upper position limit [deg]: required, unless continuous")
+    continuous: bool = spec(False, doc="a joint that turns without position limits (give no position_min/max_deg)")
     soft_margin_deg: float = spec(5.0, nonneg(), doc="references are clamped this far inside the hard limits")
     velocity_deg_s: float = spec(720.0, positive(), doc="velocity limit [deg/s]")
     tracking_error_deg: float = spec(30.0, positive(), doc="tracking-error limit [deg]")
 
+    @property
+    def lower_deg(self) -> float:
+        """The hard lower limit [deg]; -inf for a continuous joint."""
+        return -math.inf if self.position_min_deg is None else self.position_min_deg
+
+    @property
+    def upper_deg(self) -> float:
+        return math.inf if self.position_max_deg is None else self.position_max_deg
+
     def check(self, err) -> None:
-        if self.position_min_deg + 2 * self.soft_margin_deg >= self.position_max_deg:
+        if self.continuous:
+            for key in ("position_min_deg", "position_max_deg"):
+                if getattr(self, key) is not None:
+                    err(key, "a continuous joint has no position limits: remove this key, or `continuous: true`")
+            return
+        for key in ("position_min_deg", "position_max_deg"):
+            if getattr(self, key) is None:
+                err(key, "missing: every joint states its position limits (position_min_deg and position_max_deg "
+                         "[deg]), or says `continuous: true` if it has none")
+        lo, hi = self.position_min_deg, self.position_max_deg
+        if lo is not None and hi is not None and lo + 2 * self.soft_margin_deg >= hi:
             err("position_max_deg", f"must exceed position_min_deg + 2*soft_margin_deg, got "
-                f"[{self.position_min_deg}, {self.position_max_deg}] with margin {self.soft_margin_deg}")
+                f"[{lo}, {hi}] with margin {self.soft_margin_deg}")
 
 
 @dataclass(frozen=True)
@@ -94,6 +117,12 @@ class JointConfig:
     bus: str = spec(REQUIRED, doc="name of a bus under `buses`")
     driver: DriverConfig = spec(REQUIRED)
     limits: JointLimits = spec(REQUIRED)
+
+    def check(self, err) -> None:
+        """The limits must be ones the joint's protocol can encode and its drive can give: a limit
+        past them would saturate in the command encoder where the safety stage believes it has room."""
+        for key, msg in protocol_range_issues(self.driver, self.limits):
+            err(key, msg)
 
 
 @dataclass(frozen=True)
@@ -346,6 +375,10 @@ class RunConfig:
         return self.robot.n_joints
 
 
+# A run file without a case: the loop holds the pose the robot stands at (and, on a simulated
+# robot, the simulation starts from the case defaults' initial state).
+NO_CASE = {"name": "hold", "reference": {"type": "hold_measured"}}
+
 SECTIONS = {"robot": RobotConfig, "case": CaseConfig, "loop": LoopConfig, "safety": SafetyConfig,
             "daemon": DaemonConfig, "setpoints": SetpointConfig, "live": LiveConfig,
             "supervision": SupervisionConfig}
@@ -443,13 +476,17 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
                                 f"{', '.join(allowed)}"))
     sections: dict[str, Any] = {}
     sources: dict[str, str] = {}
+    where: dict[str, Ctx] = {}           # each section's context: later checks across sections name their line
     # robot first: it fixes the number of joints that the other files' vectors are checked against
     n = None
     for key in allowed:
-        if key in ("robot", "controller", "case") and key not in data:
+        if key in ("robot", "controller") and key not in data:
             issues.append(Issue(str(path), key, None, "missing required key (a path or an inline mapping)"))
             continue
-        d, ln, file, prefix = resolve(key) if key in data else ({}, {}, str(path), key)
+        if key == "case" and key not in data:       # no motion named: hold where the robot stands
+            d, ln, file, prefix = dict(NO_CASE), {}, str(path), key
+        else:
+            d, ln, file, prefix = resolve(key) if key in data else ({}, {}, str(path), key)
         if d is _FAIL:
             continue
         if overrides:
@@ -463,6 +500,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
         if key == "robot":
             n = _n_joints_of(d)
         ctx = Ctx(file, ln or {}, (), prefix, n)
+        where[key] = Ctx(file, ln or {}, (), "", n)
         if key == "controller":
             val = build_controller(d, ctx)
         elif key == "faults":
@@ -480,22 +518,17 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     run = RunConfig(sections["robot"], sections["controller"], sections["case"], sections["loop"],
                     sections["safety"], sources, sections["daemon"], sections.get("faults", ()),
                     sections["setpoints"], sections["live"], sections["supervision"])
-    _check_run(run)
+    _check_run(run, where)
     return run
 
 
-def _check_run(run: RunConfig) -> None:
-    issues: list[Issue] = []
-    T = run.loop.period
-
-    def err_at(section: str):
-        def err(key: str, msg: str):
-            issues.append(Issue(run.sources.get(section, "?"), key, None, msg))
-        return err
-
-    run.controller.estimation.check_period(T, lambda k, m: err_at("controller")(f"estimation.{k}", m))
-    if issues:
-        raise ConfigError(issues)
+def _check_run(run: RunConfig, where: dict[str, Ctx]) -> None:
+    """Checks across sections (the controller's filters against the loop's period), each issue at
+    the line of the field that is wrong."""
+    ctrl = where["controller"]
+    ctrl.issues = []
+    run.controller.estimation.check_period(run.loop.period, lambda k, m: ctrl.at(f"estimation.{k}").error(m))
+    ctrl.raise_if_any()
 
 
 class OverrideError(ValueError):

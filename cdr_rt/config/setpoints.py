@@ -22,6 +22,13 @@ class SetpointConfig:
     acceleration_deg_s2: Vec = spec(240.0, positive(), doc="acceleration limit of a commanded reference [deg/s^2]")
     approach_gain: float = spec(20.0, positive(), doc="near its target the reference closes in exponentially at "
                                                       "this rate [1/s] (capped at half the loop rate)")
+    join_tolerance_deg: float = spec(1.0, nonneg(),
+                                     doc="at a start or a reset, a robot this close to the motion's start position "
+                                         "starts the motion at once; farther, the reference joins it from the "
+                                         "measured pose over a transition within velocity_deg_s and "
+                                         "acceleration_deg_s2 (the motion's clock starts at the join)")
+    join_tolerance_deg_s: float = spec(30.0, nonneg(),
+                                       doc="and this close to the motion's start velocity [deg/s]")
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ joints:
       node_id: 1
       gear_ratio: 4.0           # external reduction after an AK10-9
       mit: {p_max: 12.5, v_max: 50.0, t_max: 65.0, kp_max: 500.0, kd_max: 5.0, host_id: 0}   # AK10-9 ranges
-    limits: {torque: 200.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
+    limits: {torque: 200.0, position_min_deg: -120, position_max_deg: 120, velocity_deg_s: 700, tracking_error_deg: 20}
   - name: elbow
     bus: sim0
     driver:
@@ -24,7 +24,7 @@ joints:
       node_id: 2
       gear_ratio: 4.0
       mit: {p_max: 12.5, v_max: 50.0, t_max: 65.0, kp_max: 500.0, kd_max: 5.0, host_id: 0}
-    limits: {torque: 200.0, position_min_deg: -150, position_max_deg: 150, tracking_error_deg: 20}
+    limits: {torque: 200.0, position_min_deg: -150, position_max_deg: 150, velocity_deg_s: 700, tracking_error_deg: 20}
 plant:
   motor:
     inertia: [0.5, 0.2]       # I   [kg m^2]

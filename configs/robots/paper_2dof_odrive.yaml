@@ -1,4 +1,6 @@
-# The paper's 2-DOF robot driven by ODrives (CANSimple, 10:1).
+# The paper's 2-DOF robot driven by ODrives (CANSimple, 10:1), each on a low-KV motor (Kt 0.3 N m/A)
+# whose current limit (axis.motor.config.current_lim, set with odrivetool) is 70 A: the drive gives
+# at most 70 A x 0.3 N m/A x 10 = 210 N m at the joint, above the torque limit of 200 N m.
 # The paper's 2-DOF cable-driven robot (control_law.md section 1).
 # Motor and cable values are the paper's; the rigid part is a documented substitute
 # (vertical planar 2-link arm of uniform rods): label results "substitute rigid part".
@@ -15,7 +17,7 @@ joints:
       protocol: odrive
       node_id: 1
       gear_ratio: 10.0
-      odrive: {watchdog_timeout: 0.1, encoder_rate_ms: 1, heartbeat_ms: 10}
+      odrive: {watchdog_timeout: 0.1, encoder_rate_ms: 1, heartbeat_ms: 10, torque_constant: 0.3, current_limit: 70.0}
     limits: {torque: 200.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: elbow
     bus: sim0
@@ -23,7 +25,7 @@ joints:
       protocol: odrive
       node_id: 2
       gear_ratio: 10.0
-      odrive: {watchdog_timeout: 0.1, encoder_rate_ms: 1, heartbeat_ms: 10}
+      odrive: {watchdog_timeout: 0.1, encoder_rate_ms: 1, heartbeat_ms: 10, torque_constant: 0.3, current_limit: 70.0}
     limits: {torque: 200.0, position_min_deg: -150, position_max_deg: 150, tracking_error_deg: 20}
 plant:
   motor:
