@@ -22,7 +22,7 @@ from .record import CycleRecord
 
 # Faults that a drive-side deadline (RPDO timeout, watchdog, heartbeat consumer) or a feedback
 # watchdog decides: their evidence is the longest gap in the commands and in the feedback.
-TIMEOUT_CAUSES = ("driver_fault", "stale_feedback", "bus_error")
+TIMEOUT_CAUSES = ("driver_fault", "stale_feedback", "bus_error", "host_stall")
 # The drive faults that are deadlines, by the code the driver reports (drivers.*: CiA 402 EMCY
 # 0x8250 RPDO timeout and 0x8130 heartbeat; ODrive's axis error WATCHDOG_TIMER_EXPIRED)
 DEADLINE_CODES = {0x8250: "RPDO timeout", 0x8130: "heartbeat timeout"}
@@ -139,7 +139,10 @@ class BlackBox:
             deadline = min(known) * 1e3 if known else None
         out["drive_deadline_ms"] = deadline
         kind = deadline_fault((fault.get("values") or {}).get("code"), str(fault.get("detail", "")))
-        if cause == "driver_fault" and kind is None:
+        if cause == "host_stall":
+            out["verdict"] = (f"the loop itself woke {digest['wake_delay_max_ms']:.1f} ms late: the host stalled "
+                              f"(the drives' own deadlines stop them; a correct stop)")
+        elif cause == "driver_fault" and kind is None:
             out["verdict"] = "not a deadline: the drive reports a fault of its own (its code and reason say which)"
         elif cause == "driver_fault" and deadline is not None:
             out["deadline"] = kind

@@ -326,7 +326,7 @@ class Rig:
         for i, lim in limits.items():
             j = joints[i]
             cur = j.limits
-            new = {}
+            new: dict[str, Any] = {}
             for key, value in lim.items():
                 if value is None:
                     continue
