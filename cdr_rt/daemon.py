@@ -586,6 +586,7 @@ class Daemon:
             self.final_line = (f"cdr-rt: the run ended as asked after {self.loop.k * self.loop.T:.3f} s of loop time"
                                + (f"; {seen} fault(s) latched and reset on the way" if seen else "")
                                + f" (exit {EXIT_OK})")
+            code = EXIT_OK
         return code
 
     def _supervise(self, ctl: threading.Thread) -> None:

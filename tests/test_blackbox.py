@@ -13,6 +13,7 @@ import pytest
 from cdr_rt.blackbox import deadline_fault
 from cdr_rt.cli.status import format_status
 from cdr_rt.daemon import EXIT_FAULTED, Daemon
+from sim_bus.faults import from_config
 
 from helpers import CONFIGS, ROOT
 
@@ -67,7 +68,6 @@ def test_a_host_stall_past_the_drives_deadline_is_a_correct_stop_and_says_so(lau
 
 def test_a_drive_that_faults_by_itself_is_not_called_a_timeout(launched):
     L = launched("cia402", **{"faults": [{"kind": "drive_fault", "start": 1.0, "joint": 1}]})
-    from sim_bus.faults import from_config
     inj = [from_config(L.sims[0], f) for f in L.loop.run_cfg.faults]
     L.loop.start()
     L.loop.begin()

@@ -15,8 +15,10 @@ from helpers import CONFIGS
 TEMPLATE = CONFIGS / "robots" / "template_socketcan.yaml"
 # the template's joints: base (CiA 402, 0.5 N m x 50), elbow (MIT AK80-9, T_MAX 18 N m, gear 1), wrist (ODrive, 9:1)
 BASE = "    limits: {torque: 20.0, position_min_deg: -170, position_max_deg: 170, velocity_deg_s: 180,\n"
-ELBOW = "    limits: {torque: 15.0, position_min_deg: -120, position_max_deg: 120, velocity_deg_s: 360, tracking_error_deg: 10}"
-WRIST = "    limits: {torque: 5.0, position_min_deg: -180, position_max_deg: 180, velocity_deg_s: 360, tracking_error_deg: 10}"
+ELBOW = ("    limits: {torque: 15.0, position_min_deg: -120, position_max_deg: 120, velocity_deg_s: 360, "
+         "tracking_error_deg: 10}")
+WRIST = ("    limits: {torque: 5.0, position_min_deg: -180, position_max_deg: 180, velocity_deg_s: 360, "
+         "tracking_error_deg: 10}")
 
 
 def _edited(tmp_path, old: str, new: str):

@@ -9,6 +9,7 @@ import threading
 import numpy as np
 import pytest
 
+from cdr_rt.config import load_section
 from cdr_rt.daemon import Daemon
 from cdr_rt.join import Joined, plan_duration
 from cdr_rt.requests import Inbox, Request, State
@@ -60,8 +61,8 @@ def test_a_withdrawal_racing_the_control_thread_has_one_winner():
     """Whatever the interleaving, the requester's answer says what the loop did."""
     rec = type("Rec", (), {"k": 1})()
     for _ in range(200):
-        ran = []
-        req = Request("setpoint", lambda r: ran.append(1))
+        ran: list[int] = []
+        req = Request("setpoint", ran.append)
         t = threading.Thread(target=req.run, args=(rec,))
         t.start()
         state = req.wait(0.0)
@@ -103,7 +104,6 @@ def test_a_swap_refused_while_faulted_is_not_applied_after_the_reset(launched, p
 @pytest.mark.parametrize("kind", ["swap", "reference"])
 def test_a_request_pending_when_a_fault_latches_is_dropped(launched, kind):
     """Accepted into the inbox, then the fault comes before the cycle boundary: it is dropped, with why."""
-    from cdr_rt.config import load_section
     L = started(launched)
     loop = L.loop
     cycles(L, 100)
