@@ -315,6 +315,7 @@ class Daemon:
         self._status_snapshot: tuple[float, dict] | None = None
         self._reports: dict[int, dict] = {}      # id(fault) -> its black box, full (built once, off the loop)
         self.final_line = ""                     # the run's verdict, printed last by `cdr-rt run`
+        self.events: list[dict] = []             # what the control thread reported (the summary's, the last 1000)
         self.identity: dict = {"pid": os.getpid(), "run_file": run_path, "robot": run.robot.name, "socket": None}
 
     # -------------------------------------------------------------- requests
@@ -482,6 +483,7 @@ class Daemon:
                     self.telemetry.event("fault", detail, {**rep["fault"], "black_box": rep}, fault=True)
                 continue
             log.info("%s: %s", kind, detail)
+            self.events = [*self.events[-999:], {"kind": kind, "detail": detail, **data}]
             if self.telemetry is not None:
                 self.telemetry.event(kind, detail, data)
 
@@ -656,6 +658,7 @@ class Daemon:
                   for f in loop.safety.faults_seen]
         out = {"tracking": loop.tracking(), "loop": lp, "safety": loop.safety.counters(),
                "faults": faults, "swaps": self.swap_log, "ended_faulted": loop.safety.fault is not None,
+               "events": self.events, "reference": loop.reference_status(),
                "controller": loop.controller_cfg.type, "cycles": loop.k,
                "real_time_settings": [str(r) for r in loop.rt_reports],
                "recording": None if not self.recorder else {"path": str(self.recorder.path),
