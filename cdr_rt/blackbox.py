@@ -55,6 +55,7 @@ class BlackBox:
         self.buf = np.full((self.cap, self.width), np.nan)
         self.written = 0
         self.received = np.zeros(b)               # each bus's frames in so far, filled by the loop
+        self.handled = np.zeros(n)                # clock time each joint's newest frame was handled (the loop)
         self.frames_out = np.zeros(b)             # commands sent to each bus this cycle, filled by the loop
         self._received_before = np.zeros(b)
         z = np.zeros(n)
@@ -63,9 +64,10 @@ class BlackBox:
 
     def write(self, rec: CycleRecord) -> None:
         """One row (the record stage, every cycle): the loop has filled `received` (each bus's
-        cumulative count of frames in) and `frames_out` (commands sent this cycle)."""
+        cumulative count of frames in), `handled` (when each joint's newest frame was handled, on the
+        loop's clock: its age at the wake is the feedback age) and `frames_out` (commands sent)."""
         _write(self.buf, self.written % self.cap, rec.t, rec.k, rec.woke, rec.wake_delay, rec.cycle_s, rec.sim_s,
-               rec.stamp, rec.stale, rec.tau, self.received, self._received_before, self.frames_out)
+               self.handled, rec.stale, rec.tau, self.received, self._received_before, self.frames_out)
         self.written += 1
 
     def freeze(self) -> np.ndarray:
@@ -159,13 +161,14 @@ class BlackBox:
 
 
 @compiled
-def _write(buf, i, t, k, woke, wake, cycle_s, sim_s, stamp, stale, tau, received, before, out):
+def _write(buf, i, t, k, woke, wake, cycle_s, sim_s, handled, stale, tau, received, before, out):
     """Row i of the ring; the frames in are this cycle's (the count's step), the commands out reset."""
-    n, nb = stamp.shape[0], received.shape[0]
+    n, nb = handled.shape[0], received.shape[0]
     row = buf[i]
     row[0], row[1], row[2], row[3], row[4], row[5] = t, k, woke, wake, cycle_s, cycle_s - sim_s
     for j in range(n):
-        row[6 + j] = woke - stamp[j]
+        age = woke - handled[j]
+        row[6 + j] = age if age > 0.0 else 0.0       # handled during this cycle's read: fresh
         row[6 + n + j] = stale[j]
         row[6 + 2 * n + j] = tau[j]
     b0 = 6 + 3 * n

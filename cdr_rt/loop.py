@@ -640,6 +640,9 @@ class ControlLoop:
         bb = self.blackbox
         for b, io in enumerate(self.ios):
             bb.received[b] = io.received
+        handled = bb.handled
+        for j, d in enumerate(self.drivers):
+            handled[j] = d.feedback.stamp
         bb.write(rec)
         if self._freeze:                        # the cycle that latched a fault: keep its window
             self._freeze = False

@@ -64,6 +64,9 @@ def test_a_host_stall_past_the_drives_deadline_is_a_correct_stop_and_says_so(lau
     assert max(cols["wake_delay_ms"]) == pytest.approx(d["wake_delay_max_ms"], abs=1e-3)
     before = cols["sim0_commands_out"][:-2]
     assert min(before) >= 2                     # a command per joint every cycle before the fault
+    # the feedback's age at each wake (since its newest frame was handled): within a period while it ran
+    age = np.array(cols["shoulder_feedback_age_ms"][:-2], dtype=float)
+    assert 0.0 <= age.min() and age.max() <= 1.5, (age.min(), age.max())
 
 
 def test_a_drive_that_faults_by_itself_is_not_called_a_timeout(launched):
@@ -119,7 +122,9 @@ def test_a_run_that_latched_a_fault_exits_non_zero_with_its_black_box(tmp_path):
     s = json.loads(summ.read_text())
     assert s["ended_faulted"] is True
     bb = s["faults"][0]["black_box"]
-    assert bb["fault"]["cause"] == s["faults"][0]["cause"] and len(bb["per_cycle"]["cycle"]) > 900
+    assert bb["fault"]["cause"] == s["faults"][0]["cause"] == "stale_feedback" and len(bb["per_cycle"]["cycle"]) > 900
+    ages = bb["digest"]["feedback_age_max_ms"]          # the silent drive's joint: nothing heard for 5 cycles
+    assert ages["shoulder"] >= 5.0 and ages["elbow"] < 1.5, ages
     run.write_text(run.read_text().split("faults:")[0])          # the same run without the fault
     p = subprocess.run([sys.executable, "-m", "cdr_rt.cli", "run", str(run), "--duration", "1.0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
