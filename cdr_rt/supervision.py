@@ -44,6 +44,7 @@ from .config.supervision import SupervisionConfig
 
 # ------------------------------------------------------------------ fault causes (stable strings)
 HOST_STALL = "host_stall"
+LOOP_RATE = "loop_rate"
 BUS_OFF = "bus_off"
 BUS_ERROR_RATE = "bus_error_rate"
 BUS_ERROR_PASSIVE = "bus_error_passive"
@@ -51,7 +52,7 @@ BUS_OVERLOAD = "bus_overload"
 SECOND_MASTER = "second_master"
 POSITION_VELOCITY_MISMATCH = "position_velocity_mismatch"
 TORQUE_MISMATCH = "torque_mismatch"
-CAUSES = (HOST_STALL, BUS_OFF, BUS_ERROR_RATE, BUS_ERROR_PASSIVE, BUS_OVERLOAD, SECOND_MASTER,
+CAUSES = (HOST_STALL, LOOP_RATE, BUS_OFF, BUS_ERROR_RATE, BUS_ERROR_PASSIVE, BUS_OVERLOAD, SECOND_MASTER,
           POSITION_VELOCITY_MISMATCH, TORQUE_MISMATCH)
 # After each of these the measured state (or the drives' obedience to it) cannot be trusted:
 # the 'hold' reaction must escalate to 'disable' (cdr_rt.reactions.reaction_for reads both this and
@@ -292,6 +293,47 @@ class HostStall(Monitor):
 
     def status(self) -> dict:
         return {"limit_s": self.limit, "worst_wake_delay_s": self.worst, "tripped": self.tripped}
+
+
+class LoopRate(Monitor):
+    """The host keeps the loop's rate: of the periods of the last window, at least `min_fraction` ran.
+
+    A host that runs only some of the cycles (a CPU-starved or throttled PC, each wake several
+    milliseconds late and the periods in between skipped) runs a law tuned for its period at an
+    irregular fraction of it; measured on this project's VM under CPU starvation, the elbow's TDE
+    loop then lost stability within seconds (docs/reliability.md). Stop with this cause first."""
+
+    def __init__(self, min_fraction: float, window: float, period: float):
+        self.min_fraction = min_fraction
+        self.T = period
+        self.win = _Window(window, period * SAMPLE_EVERY, 1)
+        self.ran = 0
+        self.last_t = -math.inf
+        self.worst = 1.0
+
+    def check(self, rec):
+        self.ran += 1
+        if self.ran % SAMPLE_EVERY:
+            return []
+        t = rec.t
+        if t - self.last_t > self.win.window:       # a start, a reset (the loop did not check meanwhile)
+            self.win.reset()
+        self.last_t = t
+        got = self.win.add(t, (self.ran,))
+        if got is None:
+            return []
+        span, (ran,) = got
+        fraction = ran / max(span / self.T, 1.0)
+        self.worst = min(self.worst, fraction)
+        if fraction >= self.min_fraction:
+            return []
+        return [(LOOP_RATE, None, f"only {fraction:.0%} of the loop's {1 / self.T:g} Hz cycles ran over the last "
+                 f"{span:.2f} s (limit {self.min_fraction:.0%}): the host does not keep the loop's rate (starved of "
+                 f"CPU?), and the law is not run at the period it is tuned for",
+                 {"fraction": fraction, "span_s": span})]
+
+    def status(self) -> dict:
+        return {"min_fraction": self.min_fraction, "worst_fraction": self.worst}
 
 
 class BusErrors(Monitor):
@@ -635,6 +677,8 @@ def make_monitors(run, buses: dict, drivers: list) -> list:
     monitors: list[Monitor] = []
     if cfg.stall_fault:
         monitors.append(HostStall(*stall_limit(run, cfg)))
+    if cfg.rate_min_fraction:
+        monitors.append(LoopRate(cfg.rate_min_fraction, cfg.rate_window_s, T))
     monitors += [BusErrors(taps, cfg, T), BusLoad(taps, admitted, cfg, T), SecondMaster(taps, cfg),
                  DriveNumbers(drivers, cfg, T)]
     return monitors
@@ -645,5 +689,6 @@ def taps_of(buses: Iterable) -> list[BusTap]:
     return [t for io in buses for t in io.taps if isinstance(t, BusTap)]
 
 
-__all__ = ["BusErrors", "BusLoad", "BusTap", "CAUSES", "DriveNumbers", "HostStall", "Monitor", "NO_FEEDBACK_CAUSES",
-           "SecondMaster", "describe_error_frame", "describe_frame", "make_monitors", "stall_limit", "taps_of"]
+__all__ = ["BusErrors", "BusLoad", "BusTap", "CAUSES", "DriveNumbers", "HostStall", "LoopRate", "Monitor",
+           "NO_FEEDBACK_CAUSES", "SecondMaster", "describe_error_frame", "describe_frame", "make_monitors",
+           "stall_limit", "taps_of"]

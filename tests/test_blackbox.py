@@ -13,9 +13,10 @@ import pytest
 from cdr_rt.blackbox import deadline_fault
 from cdr_rt.cli.status import format_status
 from cdr_rt.daemon import EXIT_FAULTED, Daemon
+from cdr_rt.launch import launch
 from sim_bus.faults import from_config
 
-from helpers import CONFIGS, ROOT
+from helpers import CONFIGS, ROOT, lockstep_run
 
 
 def started(launched, protocol="cia402", **ov):
@@ -129,3 +130,36 @@ def test_a_run_that_latched_a_fault_exits_non_zero_with_its_black_box(tmp_path):
     p = subprocess.run([sys.executable, "-m", "cdr_rt.cli", "run", str(run), "--duration", "1.0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and p.stderr.strip().splitlines()[-1].startswith("cdr-rt: the run ended as asked")
+
+
+# ------------------------------------------------------------------ the loop-rate watchdog
+
+def _starved(late_fraction: float, seconds: float, **ov):
+    """The default run with the wall clock's late wakes emulated (late_fraction of the wakes 1-13 ms
+    late): its fault, and the fraction of the periods that ran."""
+    L = launch(lockstep_run("cia402", **{"loop.timing": {"kind": "random", "seed": 0, "late_fraction": late_fraction,
+                                                         "late_ms": [1.0, 13.0], "stall_fraction": 0.0}, **ov}))
+    try:
+        L.loop.start()
+        L.loop.begin()
+        ran = 0
+        while L.loop.k < seconds / L.loop.T and L.loop.safety.fault is None:
+            L.loop.cycle()
+            ran += 1
+        return L.loop.safety.fault, ran / L.loop.k
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+def test_a_host_that_runs_a_third_of_the_cycles_stops_with_loop_rate():
+    f, fraction = _starved(0.3, 5.0)
+    assert f is not None and f.cause == "loop_rate", f
+    assert f.values["fraction"] < 0.5 and 0.5 <= f.time <= 0.6 and "does not keep the loop's rate" in f.detail
+
+
+def test_the_loop_rate_watchdog_rides_through_this_machines_late_wakes():
+    f, fraction = _starved(0.02, 5.0)         # the emulation's default lateness: 2 % of wakes late
+    assert f is None and fraction > 0.85
+    f, fraction = _starved(0.3, 5.0, **{"supervision.rate_min_fraction": None})
+    assert f is None and fraction < 0.5       # off: it runs on (and the other watchdogs judge it)

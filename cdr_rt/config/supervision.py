@@ -24,6 +24,11 @@ class SupervisionConfig:
                                        doc="wake delay [s] that latches host_stall; null = the shortest drive-side "
                                            "timeout of the robot's joints (drivers.drive_timeouts) less two periods, "
                                            "or 0.1 s where no joint has one")
+    rate_min_fraction: float | None = spec(0.5, in_range(0, 1, True, False),
+                                           doc="latch loop_rate when fewer than this fraction of the loop's periods "
+                                               "ran over rate_window_s (the others skipped: a host that cannot keep "
+                                               "the rate); null = off")
+    rate_window_s: float = spec(0.5, positive(), doc="window of the loop-rate watchdog [s]")
     # ---- the bus: error frames (SocketCAN CAN_ERR_*), bus-off, error-passive
     error_frames_max: int | None = spec(10, (lambda v: v >= 0, "must be >= 0"),
                                         doc="latch bus_error_rate when more error frames than this arrive on one bus "
