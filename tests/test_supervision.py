@@ -415,8 +415,8 @@ def test_make_monitors_taps_every_bus_and_its_status_is_json():
         loop = L.loop
         taps = S.taps_of(loop.buses.values())
         assert len(taps) == len(loop.buses) == 1
-        assert {type(m).__name__ for m in loop.monitors} == {"HostStall", "LoopRate", "BusErrors", "BusLoad", "SecondMaster",
-                                                            "DriveNumbers"}
+        assert {type(m).__name__ for m in loop.monitors} == {"HostStall", "LoopRate", "BusErrors", "BusLoad",
+                                                            "SecondMaster", "DriveNumbers"}
         loop.start()
         loop.begin()
         for _ in range(200):
