@@ -40,3 +40,11 @@ def lockstep_run(protocol: str = "cia402", **overrides):
     """The default run on the given protocol's robot, on the lockstep simulator."""
 
     return load_run(CONFIGS / "runs" / f"{RUNS[protocol]}.yaml", {"loop.clock": "lockstep", **overrides})
+
+
+def started(launched, protocol: str = "cia402", **overrides):
+    """A lockstep run launched (the `launched` fixture), its drives enabled and the loop begun."""
+    L = launched(protocol, **overrides)
+    L.loop.start()
+    L.loop.begin()
+    return L

@@ -16,14 +16,7 @@ from cdr_rt.daemon import EXIT_FAULTED, Daemon
 from cdr_rt.launch import launch
 from sim_bus.faults import from_config
 
-from helpers import CONFIGS, ROOT, lockstep_run
-
-
-def started(launched, protocol="cia402", **ov):
-    L = launched(protocol, **ov)
-    L.loop.start()
-    L.loop.begin()
-    return L
+from helpers import CONFIGS, ROOT, lockstep_run, started
 
 
 def stall_once(loop, seconds: float) -> None:

@@ -16,17 +16,10 @@ from cdr_rt.requests import Inbox, Request, State
 from cdr_rt.setpoints import Limits, SetpointCommands, SetpointSource
 from cdr_rt.trajectory import ReferenceConfig, Trajectory
 
-from helpers import CONFIGS
+from helpers import CONFIGS, started
 
 PROTOCOLS = ("cia402", "mit", "odrive")
 TDE_PD = str(CONFIGS / "controllers" / "tde_pd_robot.yaml")
-
-
-def started(launched, protocol="cia402", **ov):
-    L = launched(protocol, **ov)
-    L.loop.start()
-    L.loop.begin()
-    return L
 
 
 def cycles(L, n: int) -> None:
