@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdr_rt.daemon import SOCKETCAND_LOGGER, Daemon, quiet_routine_reads, request, request_raw
+from cdr_rt.daemon import EXIT_FAULTED, SOCKETCAND_LOGGER, Daemon, quiet_routine_reads, request, request_raw
 from cdr_rt.recorder import as_arrays, read_states
 
 from helpers import CONFIGS, ROOT
@@ -222,7 +222,8 @@ def test_no_watchdog_after_a_latched_fault(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0
+    # a run that ends with a fault latched says so to systemd and scripts (docs/cli.md, exit codes)
+    assert proc.returncode == EXIT_FAULTED
 
 
 def test_startup_failure_is_one_clear_line(tmp_path):
