@@ -159,6 +159,9 @@ class Driver(ABC):
     # come at a phase of the drive's choosing, which may sit at the loop's deadline: the read
     # waits (bounded, loop.read_wait) for a sample that is not there yet.
     feedback_on_drive_timer: ClassVar[bool] = False
+    # The joint's torque clamp [N m] (robot file `limits.torque`), set by `make_driver`: a drive whose
+    # own limit is lower refuses the bring-up rather than clip what the safety stage believes it sends.
+    torque_limit: float | None = None
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         self.joint = joint

@@ -320,6 +320,7 @@ class Cia402Driver(Driver):
         if rated != int(round(self.rated * 1000)):
             raise BringupError(f"{self.joint}: drive reports rated torque 0x6076 = {rated} mN m, the robot config "
                                f"says {self.rated * 1000:g} mN m (driver.cia402.rated_torque)")
+        self.check_max_torque(self.sdo(link, 0x6072, 0))
         for index, sub, value, size in self.configuration():
             self.sdo(link, index, sub, value, size)
         mode = self.sdo(link, 0x6061, 0)
@@ -332,6 +333,18 @@ class Cia402Driver(Driver):
         self._step(link, states.command_to(states.READY, states.SWITCHED_ON), states.SWITCHED_ON)
         # From here the RPDO deadline runs: the session keeps sending this controlword.
         self.armed = True
+
+    def check_max_torque(self, permille: int | None) -> None:
+        """Refuse a joint torque clamp above the drive's own limit 0x6072 (per mille of 0x6076):
+        the drive would clip torques the safety stage believes it sends."""
+        if self.torque_limit is None or permille is None:
+            return
+        drive_max = permille / 1000.0 * self.rated * self.cfg.gear_ratio
+        if self.torque_limit > drive_max * (1 + 1e-9):
+            raise BringupError(
+                f"{self.joint}: limits.torque {self.torque_limit:g} N m is above what the drive gives: max torque "
+                f"0x6072 = {permille} per mille of the rated {self.rated:g} N m x gear {self.cfg.gear_ratio:g} "
+                f"= {drive_max:g} N m at the joint (lower limits.torque or raise 0x6072 on the drive)")
 
     def _step(self, link: Link, cw: int, target: str | None) -> None:
         def step() -> None:

@@ -11,5 +11,7 @@ DRIVERS: dict[str, type[Driver]] = {d.protocol: d for d in (Cia402Driver, MitDri
 
 
 def make_driver(joint, period: float) -> Driver:
-    """The driver for a JointConfig."""
-    return DRIVERS[joint.driver.protocol](joint.name, joint.driver, period)
+    """The driver for a JointConfig, told the joint's torque clamp."""
+    driver = DRIVERS[joint.driver.protocol](joint.name, joint.driver, period)
+    driver.torque_limit = joint.limits.torque
+    return driver

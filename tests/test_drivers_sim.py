@@ -267,3 +267,21 @@ def test_probe_finds_the_twins(run_name, protocol, mit_ids):
         assert found[0].details["product"] == "0xC402" and "SWITCH ON DISABLED" in found[0].state
     if protocol == "odrive":
         assert found[0].state == "IDLE" and found[0].errors == "none"
+
+
+def test_bringup_refuses_a_torque_clamp_above_the_drives_max_torque(launched):
+    L = launched("cia402")
+    L.sims[0].twins[1].od[(0x6072, 0)][0] = 1500       # 1.5 x 10 N m x gear 10 = 150 N m < the clamp 200 N m
+    with pytest.raises(BringupError) as exc:
+        L.loop.start()
+    msg = str(exc.value)
+    assert msg.startswith("elbow:") and "limits.torque 200 N m" in msg and "0x6072 = 1500" in msg and "150 N m" in msg
+    assert not any(tw.torque_enabled for tw in L.sims[0].twins)
+
+
+def test_bringup_accepts_a_clamp_at_the_drives_max_torque(launched):
+    L = launched("cia402")
+    for tw in L.sims[0].twins:
+        tw.od[(0x6072, 0)][0] = 2000                   # exactly the 200 N m clamp at the joint
+    L.loop.start()
+    assert all(d.armed for d in L.loop.drivers)
