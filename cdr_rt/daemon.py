@@ -28,6 +28,7 @@ import numpy as np
 
 from drivers.session import BringupError
 
+from . import catalog
 from .config import RunConfig, load_run, load_section, run_to_plain
 from .launch import Launched, StartupError, launch
 from .loop import ControlLoop
@@ -286,13 +287,20 @@ def request_raw(path: str, data: bytes, timeout: float = 5.0) -> dict:
 
 class Daemon:
     def __init__(self, run_path: str | None, run: RunConfig, duration: float | None = None,
-                 record: str | None = None, summary: str | None = None, status_line: bool | None = None):
+                 record: str | None = None, summary: str | None = None, status_line: bool | None = None,
+                 console: Any = None):
         self.run_path = run_path
         self.run = run
         self.duration = duration
         self.record_path = record
         self.summary_path = summary
         self.status_line = sys.stderr.isatty() if status_line is None else status_line
+        # the start line and the end summary: on stdout whether or not it is a terminal (None: quiet)
+        self.console = sys.stdout if console is None else (console or None)
+        # what the start line names beside the robot: live view, CAN log, ... (label -> where)
+        self.outputs: dict[str, str] = {}
+        src = run.sources.get("controller")
+        self.controller_file: str | None = str(Path(src).resolve()) if src and src != "<memory>" else None
         self.notifier = Notifier()
         self.stop_event = threading.Event()
         self.hup = threading.Event()
@@ -342,7 +350,9 @@ class Daemon:
                 out["black_boxes"] = [self.black_box_report(i) for i in range(len(self.black_boxes))]
             return out
         if cmd == "swap":
-            return self.swap(req.get("file"))
+            return self.swap(req.get("file"), name=req.get("name"), force=req.get("force") is True)
+        if cmd == "controllers":
+            return self.controllers()
         if cmd == "reset-fault":
             assert loop is not None       # the control socket serves only once the loop is launched
             return self.reset_fault()
@@ -352,7 +362,7 @@ class Daemon:
         handler = self.commands.get(cmd)
         if handler is not None:
             return handler(self, req)
-        known = ", ".join(["status", "swap", "reset-fault", "stop", *self.commands])
+        known = ", ".join(["status", "swap", "controllers", "reset-fault", "stop", *self.commands])
         return {"ok": False, "error": f"unknown command {cmd!r}; known: {known}"}
 
     def reset_fault(self, timeout: float = 10.0) -> dict:
@@ -377,14 +387,41 @@ class Daemon:
             self.telemetry.event("reset", str(result), {"cycle": loop.k})
         return {"ok": True, "result": result}
 
-    def swap(self, path: Any, cfg=None) -> dict:
+    def controller_dirs(self) -> list[str]:
+        """The catalog's folders beside the user's and the shipped: the run's own controller folder."""
+        return [str(Path(self.controller_file).parent)] if self.controller_file else []
+
+    def controllers(self) -> dict:
+        """The catalog for this robot (which files fit its joints) and which one is running."""
+        loop = self.loop
+        n = loop.n if loop is not None else self.run.n_joints
+        entries = catalog.catalog(self.controller_dirs(), n)
+        running = {"type": loop.controller_cfg.type if loop else self.run.controller.type,
+                   "file": self.controller_file,
+                   "purpose": (loop.controller_cfg if loop else self.run.controller).purpose}
+        return {"ok": True, "controllers": [e.as_dict() for e in entries], "running": running,
+                "joints": [j.name for j in self.run.robot.joints],
+                "search": [str(d) for d in catalog.search_dirs(self.controller_dirs())]}
+
+    def swap(self, path: Any, cfg=None, name: Any = None, force: bool = False) -> dict:
         """Validate off the control thread, switch at a cycle boundary; a rejected file changes nothing,
-        and a swap the loop could not apply (faulted, stopped) is dropped, never applied later."""
+        and a swap the loop could not apply (faulted, stopped) is dropped, never applied later.
+        `name` is a catalog name (cdr_rt.catalog); a `purpose: study` file is refused unless `force`."""
         loop = self.loop
         assert loop is not None
+        entries: list[catalog.Entry] | None = None
+        if cfg is None and name is not None and not path:
+            if not isinstance(name, str) or not name:
+                return {"ok": False, "error": 'swap needs {"name": "pid_nftsm_robot"} or {"file": "controller.yaml"}'}
+            entries = catalog.catalog(self.controller_dirs())
+            try:
+                path = catalog.resolve(name, entries).path
+            except LookupError as exc:
+                log.error("swap to %s refused: %s", name, exc)
+                return {"ok": False, "error": str(exc)}
         if cfg is None:
             if not isinstance(path, str) or not path:
-                return {"ok": False, "error": 'swap needs {"file": "controller.yaml"}'}
+                return {"ok": False, "error": 'swap needs {"file": "controller.yaml"} or {"name": "NAME"}'}
             try:
                 cfg = load_section("controller", path, loop.n)
                 issues = []
@@ -398,12 +435,22 @@ class Daemon:
             except ValueError as exc:
                 log.error("swap to %s rejected: %s", path, exc)
                 return {"ok": False, "error": str(exc)}
+        if cfg.purpose == "study" and not force:
+            stem = Path(path).stem
+            alt = catalog.robot_form(stem, entries if entries is not None else catalog.catalog(self.controller_dirs()))
+            msg = (f"{path} is a study controller (purpose: study: the paper's ideal sensor, no estimation a real "
+                   f"encoder and clock need); refused on the running robot"
+                   + (f"; its robot form is {alt}" if alt else "") + " (--force swaps it anyway)")
+            log.error("swap to %s refused: %s", path, msg)
+            return {"ok": False, "error": msg, "file": path}
         req = loop.request_swap(cfg, what=f"swap to {cfg.type} from {path}")
         self.answer(req, 2.0)
         if not req.applied:
             return {**req.answer(), "file": path}
-        rec = {"controller": cfg.type, "cycle": req.cycle, "file": path}
+        rec = {"controller": cfg.type, "cycle": req.cycle, "file": path, "purpose": cfg.purpose,
+               **({"forced": True} if force and cfg.purpose == "study" else {})}
         self.swap_log.append(rec)
+        self.controller_file = str(Path(path).resolve()) if isinstance(path, str) and path else self.controller_file
         log.info("swapped to %s (%s) at cycle %d", cfg.type, path, req.cycle)
         return {**req.answer(), **rec}
 
@@ -437,11 +484,20 @@ class Daemon:
             log.info("SIGHUP: controller section unchanged")
             return
         res = self.swap(self.run_path, cfg=new.controller)
+        src = new.sources.get("controller")
+        if res.get("ok") and src:
+            self.controller_file = str(Path(src).resolve())
         log.info("SIGHUP: %s", res)
 
     def _refresh_status(self) -> None:
         assert self.loop is not None
         st = self.loop.status()
+        st["joints"] = [j.name for j in self.run.robot.joints]
+        st["controller_file"] = self.controller_file
+        st["controller_purpose"] = self.loop.controller_cfg.purpose
+        for b in (st.get("buses") or {}).values():   # frames on the bus that no driver of this robot owns
+            if isinstance(b, dict) and "unowned" in b:
+                b["foreign"] = b.pop("unowned")
         st["tracking"] = self.loop.tracking()
         st["ok"] = True
         st["snapshot_age_limit_s"] = 0.1
@@ -529,6 +585,7 @@ class Daemon:
         for hook in self.startup_hooks:
             hook(self)
         self.server.start()
+        self._say(self.start_line())
         old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
         signal.signal(signal.SIGTERM, lambda *a: self.stop_event.set())
         signal.signal(signal.SIGINT, lambda *a: self.stop_event.set())
@@ -540,6 +597,9 @@ class Daemon:
         finally:
             self.loop.request_stop()
             ctl.join(timeout=10.0)
+            if self.status_line:          # the last status line stays on the terminal, log lines start below it
+                sys.stderr.write("\r" + self._line() + "\033[K\n")
+                sys.stderr.flush()
             try:
                 self.loop.stop()          # torque to the safe state, drives disabled
             except Exception:  # pragma: no cover - a vanished bus at exit
@@ -568,9 +628,8 @@ class Daemon:
             self.launched.close()
             for s, h in old.items():
                 signal.signal(s, h)
-            if self.status_line:
-                print(file=sys.stderr)
             self._write_summary()
+            self._say(self.end_line())
         err = self.control_error
         fault = self.loop.safety.fault
         if err is not None:
@@ -621,6 +680,56 @@ class Daemon:
                 last_status = now
                 sys.stderr.write("\r" + self._line() + "\033[K")
                 sys.stderr.flush()
+
+    def _say(self, text: str) -> None:
+        if self.console is not None and text:
+            try:
+                print(text, file=self.console, flush=True)
+            except (OSError, ValueError):     # a closed pipe must not turn a safe stop into a traceback
+                pass
+
+    def start_line(self) -> str:
+        """What runs, on one line: robot, each bus's interface and protocols, controller, socket, outputs."""
+        run = self.run
+        buses = []
+        for name, bus in run.robot.buses.items():
+            joints = [j for j in run.robot.joints if j.bus == name]
+            if not joints:
+                continue
+            protos = sorted({j.driver.protocol for j in joints})
+            buses.append(f"{name} ({bus.interface} {bus.channel}: {', '.join(protos)}; "
+                         f"{', '.join(j.name for j in joints)})")
+        c = self.loop.controller_cfg if self.loop is not None else run.controller
+        where = f" from {self.controller_file}" if self.controller_file else " (inline)"
+        purpose = f", purpose {c.purpose}" if c.purpose else ""
+        parts = [f"robot {run.robot.name}", "buses " + ", ".join(buses), f"controller {c.type}{where}{purpose}",
+                 f"case {run.case.name}", f"socket {self.identity.get('socket')}"]
+        if self.duration is not None:
+            parts.append(f"duration {self.duration:g} s")
+        outputs = {**({"record": str(self.record_path)} if self.record_path else {}), **self.outputs,
+                   **({"summary": str(self.summary_path)} if self.summary_path else {})}
+        parts += [f"{k} {v}" for k, v in outputs.items()]
+        return f"cdr-rt: running pid {os.getpid()}: " + "; ".join(parts)
+
+    def end_line(self) -> str:
+        """How the run went, on one line: duration, faults, tracking per joint by name, overruns."""
+        loop = self.loop
+        if loop is None:
+            return ""
+        tr = loop.tracking()
+        names = [j.name for j in self.run.robot.joints]
+        seen = loop.safety.faults_seen
+        if seen:
+            faults = f"{len(seen)} fault(s): " + ", ".join(
+                f"{f.cause}{' on ' + f.joint if f.joint else ''} at t = {f.time:.3f} s" for f in seen)
+            if loop.safety.fault is not None:
+                faults += " (latched at the end)"
+        else:
+            faults = "no faults"
+        per = ", ".join(f"{n} {r:.4f}/{m:.4f}" for n, r, m in zip(names, tr["rms_deg"], tr["max_deg"]))
+        stats = loop.stats.summary()
+        return (f"cdr-rt: ran {loop.k * loop.T:.3f} s ({loop.k} cycles); {faults}; tracking error RMS/max [deg]: "
+                f"{per}; {stats.get('overruns', 0)} overruns, {stats.get('skipped_periods', 0)} periods skipped")
 
     def _short(self) -> str:
         loop = self.loop

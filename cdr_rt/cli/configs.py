@@ -16,6 +16,20 @@ from ..schema import ConfigError, Issue, load_yaml
 from .common import add_command
 
 
+PROTOCOL_BLOCKS = ("cia402", "mit", "odrive")
+
+
+def own_protocol_only(robot: dict) -> dict:
+    """A resolved robot shows each joint's own protocol's options, not the other protocols' defaults."""
+    for j in robot.get("joints") or []:
+        drv = j.get("driver") if isinstance(j, dict) else None
+        if isinstance(drv, dict):
+            for block in PROTOCOL_BLOCKS:
+                if block != drv.get("protocol"):
+                    drv.pop(block, None)
+    return robot
+
+
 def check(args: argparse.Namespace) -> int:
     status = 0
     for f in args.files:
@@ -31,6 +45,7 @@ def check(args: argparse.Namespace) -> int:
             if kind == "run":
                 run = load_run(f)              # applies the robot's calibration file, if any
                 plain = run_to_plain(run)
+                own_protocol_only(plain["robot"])
                 warnings = [t.warning for t in drive_timeouts(run.robot, run.loop.period) if t.warning]
                 robot_file = run.sources.get("robot")
                 notes = describe(run.robot, None if robot_file == str(Path(f)) else robot_file)
@@ -41,6 +56,8 @@ def check(args: argparse.Namespace) -> int:
                     notes = describe(cfg, f)
                     warnings = [t.warning for t in drive_timeouts(cfg, 0.001) if t.warning]
                 plain = to_plain(cfg)
+                if kind == "robot":
+                    own_protocol_only(plain)
             print(f"# {f}: valid {kind} configuration (resolved)")
             for line in notes:          # where the joints' zero offsets come from
                 print(f"# {line}")

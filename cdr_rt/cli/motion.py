@@ -86,7 +86,34 @@ def follow(args: argparse.Namespace) -> int:
     _print(args, reply, sock, "follow")
     if not args.json:
         print(f"follow: {reply.get('waypoints')} waypoints over {reply.get('duration_s', 0):.2f} s from {path}")
+    if args.wait:
+        _wait_trajectory(args, reply)
     return 0
+
+
+def _wait_trajectory(args: argparse.Namespace, reply: dict) -> None:
+    """Poll the daemon's status until the trajectory has run to its end and every joint is within
+    --tolerance of the reference; a fault, or another command taking over the reference, ends the wait."""
+    deadline = time.monotonic() + args.wait
+    file = reply.get("file")
+    while True:
+        st, _ = _ask(args, {"cmd": "status"})
+        if st.get("fault"):
+            raise CliError(f"the robot faulted while following: {st['fault'].get('cause')}", 1)
+        ref = st.get("reference") or {}
+        if ref.get("source") != "trajectory" or (file and ref.get("file") != file):
+            raise CliError(f"the trajectory was replaced before its end (the reference is now "
+                           f"{ref.get('source', '?')})", 1)
+        e = st.get("e_deg")
+        if ref.get("done") and isinstance(e, list) and e:
+            err = max(abs(x) for x in e)
+            if err <= args.tolerance:
+                if not args.json:
+                    print(f"follow: done, within {err:.3f} deg of the last waypoint")
+                return
+        if time.monotonic() > deadline:
+            raise CliError(f"the trajectory had not ended within {args.tolerance} deg after {args.wait} s", 1)
+        time.sleep(0.1)
 
 
 def _socket_args(p: argparse.ArgumentParser) -> None:
@@ -113,4 +140,9 @@ def register(sub) -> None:
                     "Send a trajectory file (timed waypoints, see docs/setpoints.md) to the running daemon: "
                     "quintic segments from the present reference, within the setpoints limits.")
     p.add_argument("file", metavar="TRAJECTORY.yaml", help="waypoints file: waypoints: [{t: S, q_deg: [...]}, ...]")
+    p.add_argument("--wait", type=positive(float), default=None, metavar="S",
+                   help="wait up to S seconds until the trajectory has ended and every joint is within --tolerance "
+                        "(default: return at once)")
+    p.add_argument("--tolerance", type=positive(float), default=0.5, metavar="DEG",
+                   help="how close to the reference is reached, for --wait")
     _socket_args(p)

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
+from pathlib import Path
 
-from .. import paths
+from .. import catalog, paths
 from ..canlog import CanLog, check_path
 from ..daemon import Daemon, default_socket_path, queue_logging, request
 from ..live import LiveUnavailable, LiveView
@@ -53,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
             assert d.loop is not None           # sinks are made after the launch
             return live.bind(d.loop.ring)
         daemon.sink_factories.append(bind_live)
+        daemon.outputs["live"] = live.url
         print(f"cdr-rt: live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; layout "
               f"{paths.config('foxglove', 'cdr-rt.json')})", file=sys.stderr, flush=True)
     if args.can_log:
@@ -63,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             canlog.open()
             canlog.attach(d.loop.buses)
         daemon.startup_hooks.append(start_log)
+        daemon.outputs["can log"] = str(args.can_log)
         daemon.shutdown_hooks.append(lambda d: canlog.close())
     listener = queue_logging(args.log_level.upper())
     try:
@@ -103,11 +108,54 @@ def _result(cmd: str, reply: dict) -> str:
     return str(r) if r is not None else "done"
 
 
+def _looks_like_a_path(text: str) -> bool:
+    return os.sep in text or text.endswith((".yaml", ".yml")) or Path(text).exists()
+
+
+def swap_request(target: str, force: bool) -> dict:
+    """A file (checked here: exists, is a controller file) or a catalog name (the daemon resolves it)."""
+    msg: dict = {"cmd": "swap"}
+    if _looks_like_a_path(target):
+        msg["file"] = str(expect_kind(target, "controller").resolve())
+    else:
+        msg["name"] = target
+    if force:
+        msg["force"] = True
+    return msg
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (or is a zombie its parent has not reaped yet)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:            # alive, another user's
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def wait_exit(reply: dict, sock: str, timeout: float) -> float:
+    """After a stop: wait until the daemon's socket is gone and its process has exited; the seconds waited."""
+    t0 = time.monotonic()
+    pid = (reply.get("daemon") or {}).get("pid")
+    while True:
+        done = not os.path.exists(sock) and (not isinstance(pid, int) or _gone(pid))
+        if done:
+            return time.monotonic() - t0
+        if time.monotonic() - t0 > timeout:
+            raise CliError(f"the daemon on {sock} (pid {pid}) has not exited {timeout:g} s after the stop", 1)
+        time.sleep(0.05)
+
+
 def client(cmd: str):
     def go(args: argparse.Namespace) -> int:
         msg: dict = {"cmd": cmd}
         if cmd == "swap":
-            msg["file"] = str(expect_kind(args.file, "controller").resolve())
+            msg = swap_request(args.controller, args.force)
         box = output_file(getattr(args, "black_box", None))
         if box is not None:
             msg["black_box"] = "full"
@@ -126,8 +174,68 @@ def client(cmd: str):
                 print(f"{cmd}: {_result(cmd, reply)}")
         if not reply.get("ok"):
             raise CliError(f"{cmd} refused by the daemon: {reply.get('error', 'no reason given')}", 1)
+        if cmd == "stop" and args.wait is not None:
+            waited = wait_exit(reply, sock, args.wait)
+            if not args.json:
+                print(f"stop: the daemon exited ({waited:.2f} s after the request)")
         return 0
     return go
+
+
+def format_controllers(reply: dict, local: bool) -> str:
+    """The catalog as a table: name, purpose, law, joints, source, what it is; the running one starred."""
+    entries = reply.get("controllers") or []
+    running = reply.get("running") or {}
+    run_file = running.get("file")
+    lines = []
+    if local:
+        lines.append("no daemon running: the controllers on this machine (whether each fits a robot is checked "
+                     "against the running daemon's robot)")
+    else:
+        lines.append(f"running: {running.get('type')} from {run_file or 'the run file (inline)'}"
+                     + (f" (purpose {running['purpose']})" if running.get("purpose") else "")
+                     + f"; robot joints: {', '.join(reply.get('joints') or [])}")
+    rows = [("", "name", "purpose", "law", "joints", "source", "what it is")]
+    for e in entries:
+        mark = "*" if run_file and e.get("path") == run_file else ""
+        what = e.get("description") or ""
+        if e.get("shadowed_by"):
+            what = f"(shadowed by {e['shadowed_by']}) " + what
+        if e.get("problem"):
+            what = f"(cannot run here: {e['problem']}) " + what
+        rows.append((mark, str(e.get("name")), e.get("purpose") or "unstated", str(e.get("type") or "-"),
+                     "any" if e.get("joints") is None else str(e["joints"]), str(e.get("source")), what))
+    widths = [max(len(r[i]) for r in rows) for i in range(6)]
+    for r in rows:
+        lines.append("  ".join(c.ljust(w) for c, w in zip(r[:6], widths)) + "  " + r[6])
+    lines.append("swap by name: cdr-rt swap NAME (a study controller needs --force); folders searched: "
+                 + ", ".join(reply.get("search") or []))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def controllers(args: argparse.Namespace) -> int:
+    extra = list(args.dir or [])
+    sock = args.socket or default_socket_path()
+    reply: dict | None = None
+    if not extra and os.path.exists(sock):
+        try:
+            reply, sock = _ask(args, {"cmd": "controllers"})
+        except CliError:
+            reply = None
+        if reply is not None and not reply.get("ok"):     # a daemon of an older version: list locally
+            reply = None
+    local = reply is None
+    if reply is None:
+        entries = catalog.catalog(extra)
+        reply = {"ok": True, "controllers": [e.as_dict() for e in entries], "running": None,
+                 "search": [str(d) for d in catalog.search_dirs(extra)]}
+    if args.json:
+        print(json.dumps(reply, indent=1))
+    else:
+        if not local:
+            print(identity(reply, sock))
+        print(format_controllers(reply, local))
+    return 0
 
 
 def port_number(text: str) -> int:
@@ -171,11 +279,26 @@ def register(sub) -> None:
                    help="write every fault's black box (each cycle of the seconds before it: wake delay, cycle "
                         "time, feedback age per joint, frames per bus, torque) to FILE")
     socket_arg(p)
-    p = add_command(sub, "swap", client("swap"), "swap the running controller for the one in FILE (bumpless)")
-    p.add_argument("file", metavar="CONTROLLER.yaml", help="controller file, validated before the swap")
+    p = add_command(sub, "controllers", controllers,
+                    "the controllers you can run: shipped and your own, what each is for, which is running",
+                    "List the controller files by name (the shipped configs/controllers and yours: "
+                    "$CDR_RT_CONTROLLERS, ~/.config/cdr-rt/controllers, the running run's controller folder), each "
+                    "file's purpose (robot or study), law and joint count, and which one the running daemon runs.")
+    p.add_argument("--dir", action="append", default=None, metavar="DIR",
+                   help="also list the controller files in DIR (repeatable; lists locally, without asking the daemon)")
+    socket_arg(p)
+    p = add_command(sub, "swap", client("swap"), "swap the running controller for another, by name or file (bumpless)")
+    p.add_argument("controller", metavar="NAME|CONTROLLER.yaml",
+                   help="a name from `cdr-rt controllers` (e.g. tde_pd_robot) or a controller file; validated before "
+                        "the swap")
+    p.add_argument("--force", action="store_true",
+                   help="swap to a `purpose: study` controller (the paper's ideal sensor) on the running robot anyway")
     socket_arg(p)
     p = add_command(sub, "reset-fault", client("reset-fault"), "reset a latched fault (motion resumes)")
     socket_arg(p)
     p = add_command(sub, "stop", client("stop"), "stop the daemon safely (drives to their safe state)")
+    p.add_argument("--wait", type=positive(float), nargs="?", const=30.0, default=None, metavar="S",
+                   help="return only once the daemon has exited (its drives safe, recording closed), up to S "
+                        "seconds (30 without S)")
     socket_arg(p)
 

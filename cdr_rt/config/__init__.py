@@ -52,7 +52,8 @@ from .setpoints import LiveConfig, SetpointConfig
 from .supervision import SupervisionConfig
 
 __all__ = [
-    "ActuatorConfig", "BusConfig", "CableConfig", "CaseConfig", "Cia402Options", "ControllerConfig", "DaemonConfig",
+    "ActuatorConfig", "BusConfig", "CONTROLLER_PURPOSES",
+    "CableConfig", "CaseConfig", "Cia402Options", "ControllerConfig", "DaemonConfig",
     "DisturbanceConfig", "DriverConfig", "FAULT_KINDS", "FaultConfig", "FrictionConfig", "InitialConfig",
     "JointConfig", "JointLimits", "LinksConfig", "LiveConfig", "SetpointConfig", "LoopConfig", "MitOptions",
     "MotorConfig", "OdriveOptions", "OverrideError", "PlantConfig", "RobotConfig", "RunConfig", "SafetyConfig",
@@ -170,19 +171,27 @@ class RobotConfig:
 # ------------------------------------------------------------------ controller
 
 
+CONTROLLER_PURPOSES = ("robot", "study")
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
+    """`purpose` says what the file is for: `robot` (the estimation a real encoder and clock need),
+    `study` (the paper's ideal sensor: a swap onto a running robot is refused without --force), or
+    None when the file does not say (a user's file: accepted, shown as unstated)."""
+
     type: str
     gains: Any
     estimation: EstimationConfig = EstimationConfig()
     bumpless_time: float = 0.05
+    purpose: str | None = None
 
 
 def build_controller(data: Any, ctx: Ctx) -> Any:
     if not isinstance(data, dict):
         ctx.error(f"expected a mapping, got {data!r}")
         return _FAIL
-    allowed = ("type", "gains", "estimation", "bumpless_time")
+    allowed = ("purpose", "type", "gains", "estimation", "bumpless_time")
     for k in data:
         if k not in allowed:
             ctx.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
@@ -197,9 +206,12 @@ def build_controller(data: Any, ctx: Ctx) -> Any:
     est = build(EstimationConfig, data.get("estimation", {}), ctx.child("estimation"))
     bt = data.get("bumpless_time", 0.05)
     bt = convert(float, bt, ctx.child("bumpless_time"), (nonneg(),))
+    purpose = data.get("purpose")
+    if purpose is not None and not one_of(purpose, CONTROLLER_PURPOSES, ctx.child("purpose"), "purpose"):
+        return _FAIL
     if any(x is _FAIL for x in (gains, est, bt)) or any(k not in allowed for k in data):
         return _FAIL
-    return ControllerConfig(typ, gains, est, bt)
+    return ControllerConfig(typ, gains, est, bt, purpose)
 
 
 # ------------------------------------------------------------------ case
@@ -583,7 +595,8 @@ def run_to_plain(run: RunConfig) -> dict[str, Any]:
     """A run as plain, picklable YAML-shaped data (sweep workers, overrides, recordings)."""
     c = run.controller
     return {"robot": to_plain(run.robot),
-            "controller": {"type": c.type, "gains": to_plain(c.gains), "estimation": to_plain(c.estimation),
+            "controller": {**({"purpose": c.purpose} if c.purpose else {}), "type": c.type,
+                           "gains": to_plain(c.gains), "estimation": to_plain(c.estimation),
                            "bumpless_time": c.bumpless_time},
             "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
             "daemon": to_plain(run.daemon), "faults": to_plain(run.faults), "setpoints": to_plain(run.setpoints),

@@ -1,3 +1,4 @@
+purpose: robot
 # Model-free PID with anti-windup (baseline).
 type: pid
 gains:

@@ -1,3 +1,4 @@
+purpose: study
 # The proposed control (Wang et al. 2021, eqs 6-19) with the paper's gains.
 type: pid_nftsm
 gains:

@@ -1,3 +1,4 @@
+purpose: robot
 # The proposed control (Wang et al. 2021, eqs 6-19) for the 12-joint arm (configs/robots/arm12_4bus.yaml):
 # the paper's gains and the estimation filters of pid_nftsm_robot.yaml, with per joint:
 #   eps   the paper's 0.5 at the base joint, 0.3 elsewhere (its second joint's value);

@@ -1,3 +1,4 @@
+purpose: robot
 # The proposed control with the paper's gains, plus the estimation filters a real robot needs:
 # encoder quantisation and wall-clock jitter make the raw second difference unusable for TDE
 # (measured: the unfiltered law faults within a second in real time on this machine).

@@ -1,3 +1,4 @@
+purpose: robot
 # The proposed control on the robot with a torque-driven Kalman estimator instead of the low-pass
 # filters (docs/estimators.md): the applied torque is the model's input (qdd = tau/J + f, J the
 # joint's inertia), Nhat low-passed as in pid_nftsm_robot.yaml. Without that Nhat filter the loop

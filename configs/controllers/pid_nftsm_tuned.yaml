@@ -1,3 +1,4 @@
+purpose: study
 # written by cdr-rt tune (paper section 3.4, on the simulator)
 type: pid_nftsm
 gains:

@@ -1,3 +1,4 @@
+purpose: study
 # Classic TDE with PD error dynamics (fallback): critically damped at 20 rad/s.
 type: tde_pd
 gains:

@@ -1,3 +1,4 @@
+purpose: robot
 # Classic TDE with PD error dynamics (fallback): critically damped at 20 rad/s.
 # The robot form: the paper's gains with the estimation a real encoder and a real clock need
 # (the same as pid_nftsm_robot.yaml), so a swap on the robot keeps the pipeline the loop was checked with.

@@ -1,3 +1,4 @@
+purpose: study
 # M. Van's PID-NFTSM, model-free form (paper eqs 20-25), the paper's parameters.
 type: van_pid_nftsm
 gains:

@@ -1,3 +1,4 @@
+purpose: robot
 # M. Van's PID-NFTSM, model-free form (paper eqs 20-25), the paper's parameters.
 # The robot form: the paper's gains with the estimation a real encoder and a real clock need
 # (the same as pid_nftsm_robot.yaml), so a swap on the robot keeps the pipeline the loop was checked with.

@@ -1,3 +1,4 @@
+purpose: study
 # Y. Wang's TDE-NFTSM (paper eq 27), same parameters as the proposed control.
 type: wang_nftsm
 gains:

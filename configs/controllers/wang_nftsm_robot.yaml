@@ -1,3 +1,4 @@
+purpose: robot
 # Y. Wang's TDE-NFTSM (paper eq 27), same parameters as the proposed control.
 # The robot form: the paper's gains with the estimation a real encoder and a real clock need
 # (the same as pid_nftsm_robot.yaml), so a swap on the robot keeps the pipeline the loop was checked with.

@@ -3,6 +3,11 @@
 # (`cdr-rt probe --bus socketcan:can0`) before enabling anything. The control laws are per
 # joint and need no rigid-body model: a robot on hardware needs no `plant` section (a study,
 # the margin tool or a cdr_sim bus simulate the robot and do need one).
+# A controller for any number of joints: configs/controllers/pid_nftsm_generic.yaml (scalar gains,
+# a small Mbar; `cdr-rt identify` measures yours). A run file of two lines runs it, holding the pose
+# the robot stands in (no `case`: then `cdr-rt move` / `cdr-rt follow` command it):
+#   robot: my-arm.yaml
+#   controller: pid_nftsm_generic.yaml      (a path relative to the run file, or your own copy)
 name: my-arm
 buses:
   can0: {interface: socketcan, channel: can0, bitrate: 1000000}   # sudo ip link set can0 up type can bitrate 1000000
