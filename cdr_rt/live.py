@@ -26,11 +26,19 @@ from typing import Any
 
 import numpy as np
 
-from .recorder import COLUMNS, EVENT_SCHEMA, EVENT_TOPIC, FAULT_TOPIC, STATE_TOPIC, state_schema
+from .recorder import (
+    COLUMNS,
+    EVENT_SCHEMA,
+    EVENT_TOPIC,
+    FAULT_TOPIC,
+    LOG_TOPIC,
+    STATE_TOPIC,
+    channel_metadata,
+    state_schema,
+)
 
 log = logging.getLogger(__name__)
 
-LOG_TOPIC = "/cdr_rt/log"
 HOST = "127.0.0.1"
 INSTALL_HINT = "the live view needs the `live` extra: pip install 'cdr-rt[live]' (foxglove-sdk)"
 
@@ -95,7 +103,7 @@ class LiveView:
                                           server_listener=self.subscribers)
         except Exception as exc:  # the SDK raises RuntimeError (address in use, ...)
             raise LiveUnavailable(f"live view: cannot listen on {HOST}:{port}: {exc}") from None
-        meta = {"joints": ",".join(joint_names), "robot": robot}
+        meta = channel_metadata(joint_names, robot)
         self.state = fg.Channel(STATE_TOPIC, schema=live_state_schema(n_joints), message_encoding="json",
                                 context=self.ctx, metadata=meta)
         self.fault_ch = fg.Channel(FAULT_TOPIC, schema=EVENT_SCHEMA, message_encoding="json", context=self.ctx)
@@ -147,7 +155,7 @@ class LiveView:
                              "cycle": _num(r[c["cycle_time"]])}
             msg["fault"] = bool(r[c["fault"]] > 0)
             msg["clamped"] = int(r[c["clamped"]])
-            msg["unowned"] = int(r[c["unowned"]])
+            msg["foreign"] = int(r[c["foreign"]])
             self.state.log(msg, log_time=self._t_wall0 + int(t * 1e9))
             self.published += 1
 

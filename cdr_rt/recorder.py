@@ -24,6 +24,34 @@ log = logging.getLogger(__name__)
 STATE_TOPIC = "/cdr_rt/state"
 FAULT_TOPIC = "/cdr_rt/fault"
 EVENT_TOPIC = "/cdr_rt/event"
+LOG_TOPIC = "/cdr_rt/log"
+
+# Each per-joint array's unit, as the state message carries it (SI), and as the CSV export writes it
+UNITS = {"q": "rad", "qd": "rad/s", "ref": "rad", "e": "rad", "tau_cmd": "N m", "tau": "N m",
+         "s_pid": "rad/s", "gain": "1", "nhat": "N m"}
+CSV_UNITS = {"q": ("deg", DEG), "qd": ("deg_s", DEG), "ref": ("deg", DEG), "e": ("deg", DEG),
+             "tau_cmd": ("Nm", 1.0), "tau": ("Nm", 1.0), "s_pid": ("rad_s", 1.0), "gain": ("1", 1.0),
+             "nhat": ("Nm", 1.0)}
+
+# foxglove.Log as a JSON schema (Foxglove's Log panel reads a channel of this schema name); levels:
+# 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL
+LOG_SCHEMA = {"title": "foxglove.Log", "type": "object", "properties": {
+    "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+    "level": {"type": "integer"}, "message": {"type": "string"}, "name": {"type": "string"},
+    "file": {"type": "string"}, "line": {"type": "integer"}}}
+LOG_INFO, LOG_ERROR = 2, 4
+
+
+def log_message(kind: str, detail: str, fault: bool, ns: int) -> dict:
+    """A fault or event as a foxglove.Log message (the recording's and the live view's /cdr_rt/log)."""
+    return {"timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9}, "level": LOG_ERROR if fault else LOG_INFO,
+            "message": f"{kind}: {detail}", "name": "cdr_rt", "file": "", "line": 0}
+
+
+def channel_metadata(joint_names: list[str], robot: str) -> dict[str, str]:
+    """The state channel's metadata (MCAP and live view alike): which joint each array index is, units."""
+    return {"joints": ",".join(joint_names), "robot": robot, "units": json.dumps(UNITS),
+            "frames": "t [s] loop time; timing [s]; foreign: frames on the buses no driver of this robot owns"}
 
 
 def _vec(n: int) -> dict:
@@ -36,7 +64,8 @@ def state_schema(n: int) -> dict:
                   "cycle": {"type": "integer"},
                   "timing": {"type": "object", "properties": {k: {"type": "number"} for k in
                                                               ("wake", "read", "compute", "write", "cycle")}},
-                  "fault": {"type": "boolean"}, "clamped": {"type": "integer"}, "unowned": {"type": "integer"}})
+                  "fault": {"type": "boolean"}, "clamped": {"type": "integer"},
+                  "foreign": {"type": "integer", "description": "frames on the buses no driver owns (the SYNC, ...)"}})
     return {"title": "cdr_rt.State", "type": "object", "properties": props,
             "description": "one control cycle: positions [rad], torques [N m], controller internals"}
 
@@ -48,6 +77,12 @@ EVENT_SCHEMA = {"title": "cdr_rt.Event", "type": "object",
 
 def _num(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
+
+
+def joint_names_of(config: dict | None, n: int) -> list[str]:
+    joints = ((config or {}).get("robot") or {}).get("joints") or []
+    names = [str(j.get("name")) for j in joints if isinstance(j, dict) and j.get("name")]
+    return names if len(names) == n else [f"joint{j + 1}" for j in range(n)]
 
 
 class Recorder:
@@ -68,9 +103,13 @@ class Recorder:
         self.w.start(profile="", library="cdr-rt")
         sid = self.w.register_schema("cdr_rt.State", "jsonschema", json.dumps(state_schema(self.n)).encode())
         eid = self.w.register_schema("cdr_rt.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
-        self.state_ch = self.w.register_channel(STATE_TOPIC, "json", sid)
+        lid = self.w.register_schema("foxglove.Log", "jsonschema", json.dumps(LOG_SCHEMA).encode())
+        robot = str(((config or {}).get("robot") or {}).get("name") or "cdr-rt")
+        meta = channel_metadata(joint_names_of(config, self.n), robot)
+        self.state_ch = self.w.register_channel(STATE_TOPIC, "json", sid, metadata=meta)
         self.fault_ch = self.w.register_channel(FAULT_TOPIC, "json", eid)
         self.event_ch = self.w.register_channel(EVENT_TOPIC, "json", eid)
+        self.log_ch = self.w.register_channel(LOG_TOPIC, "json", lid)
         if config is not None:
             self.w.add_metadata("config", {"run": json.dumps(config, default=str)})
         self._lock = threading.Lock()
@@ -104,7 +143,7 @@ class Recorder:
         for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat"):
             parts.append(f'"{name}":' + vec())
         parts.append('"timing":{"wake":%.6g,"read":%.6g,"compute":%.6g,"write":%.6g,"cycle":%.6g}')
-        parts.append('"fault":%s,"clamped":%d,"unowned":%d}')
+        parts.append('"fault":%s,"clamped":%d,"foreign":%d}')
         return ",".join(parts)
 
     def drain(self) -> int:
@@ -126,13 +165,13 @@ class Recorder:
         vals = rows[:, self._order]
         faults = rows[:, c["fault"]] > 0
         clamped = rows[:, c["clamped"]].astype(int)
-        unowned = rows[:, c["unowned"]].astype(int)
+        foreign = rows[:, c["foreign"]].astype(int)
         finite = np.isfinite(vals).all(axis=1)
         with self._lock:
             for i in range(len(rows)):
                 v = vals[i].tolist()
                 v[1] = int(v[1])
-                text = tpl % (*v, "true" if faults[i] else "false", clamped[i], unowned[i])
+                text = tpl % (*v, "true" if faults[i] else "false", clamped[i], foreign[i])
                 if not finite[i]:     # JSON has no NaN or inf (no key contains "nan" or "inf")
                     text = text.replace("-inf", "null").replace("nan", "null").replace("inf", "null")
                 data = text.encode()
@@ -145,8 +184,10 @@ class Recorder:
     def event(self, kind: str, detail: str, data: dict | None = None, fault: bool = False) -> None:
         payload = json.dumps({"kind": kind, "detail": detail, "data": data or {}}, default=str).encode()
         ts = time.time_ns()
+        line = json.dumps(log_message(kind, detail, fault, ts)).encode()
         with self._lock:
             self.w.add_message(self.fault_ch if fault else self.event_ch, ts, payload, ts)
+            self.w.add_message(self.log_ch, ts, line, ts)
 
     def close(self) -> None:
         drain = getattr(self, "_drain", None)
@@ -199,6 +240,8 @@ def read_states(path: str | Path) -> tuple[list[dict], list[dict]]:
                 d = json.loads(message.data)
                 if channel.topic == STATE_TOPIC:
                     states.append(d)
+                elif channel.topic == LOG_TOPIC:     # the faults and events again, as foxglove.Log
+                    continue
                 else:
                     d["topic"] = channel.topic
                     events.append(d)
@@ -244,18 +287,24 @@ def as_arrays(states: list[dict]) -> dict[str, np.ndarray]:
     return out
 
 
+def csv_columns(names: list[str]) -> list[str]:
+    """The export's header: each joint's quantity by name with its unit (shoulder_q_deg, elbow_tau_Nm, ...)."""
+    return ["t_s", "cycle"] + [f"{j}_{k}_{CSV_UNITS[k][0]}" for k in COLUMNS for j in names]
+
+
 def export_csv(path: str | Path, out: str | Path) -> int:
+    """Every cycle as a CSV row; angles in degrees, torques in N m, columns named by joint and unit."""
     states, _ = _states_or_fail(path)
     a = as_arrays(states)
     n = a["q"].shape[1]
-    cols = ["t", "cycle"] + [f"{k}{j}" for k in COLUMNS for j in range(n)]
+    names = joint_names_of(read_config(path), n)
     with open(out, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(cols)
+        w.writerow(csv_columns(names))
         for i in range(len(states)):
             row = [a["t"][i], int(a["cycle"][i])]
             for k in COLUMNS:
-                row += list(a[k][i])
+                row += list(a[k][i] * CSV_UNITS[k][1])
             w.writerow(row)
     return len(states)
 

@@ -16,7 +16,7 @@ def columns(n: int) -> list[str]:
     cols = ["t", "cycle"]
     for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat"):
         cols += [f"{name}{j}" for j in range(n)]
-    cols += ["wake", "read", "compute", "write", "cycle_time", "fault", "clamped", "unowned"]
+    cols += ["wake", "read", "compute", "write", "cycle_time", "fault", "clamped", "foreign"]
     return cols
 
 

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 import cdr_rt.cli.configs as C
 from cdr_rt.cli import build_parser, main
-from cdr_rt.cli.status import format_status, identity
+from cdr_rt.cli.status import FOREIGN, format_status, identity
 from cdr_rt.daemon import ControlServer
 from cdr_rt.progress import progress
 from cdr_rt.recorder import Recorder
@@ -50,7 +50,7 @@ RECORDED_STATUS = {
              "cycle_s": {"p50": 0.00015848931924611142, "p99": 0.005248074602497722, "p99.9": 0.01091286399969249,
                          "max": 0.01091286399969249, "mean": 0.0004373263623529056, "n": 850}},
     "safety": {"torque_clamped": [0, 2], "torque_rate_limited": [0, 0], "reference_clamped": [0, 0]},
-    "swaps": 0, "buses": {"sim0": {"received": 437, "unowned": 0, "rejected": 0, "send_errors": 0}},
+    "swaps": 0, "buses": {"sim0": {"received": 437, "foreign": 0, "rejected": 0, "send_errors": 0}},
     "q_deg": [0.47131347656250006, 11.206604003906248], "e_deg": [1.3265671097375868, -9.408723417606161],
     "tau": [0.0, 0.0], "gain": [2.8290500374947376, 8.73966248138581],
     "tracking": {"rms_deg": [0.3018688353112581, 1.4952059990848674],
@@ -113,12 +113,15 @@ BAD_ARGS: dict[str, list[list[str]]] = {
             ["--live-port", "70000"], ["--live-port", "port"]],
     "status": [["--socket", "{tmp}/none.sock"], []],
     "swap": [["{tmp}/missing.yaml", "--socket", "{tmp}/none.sock"], [PID, "--socket", "{tmp}/none.sock"],
-             [CASE, "--socket", "{tmp}/none.sock"]],
+             [CASE, "--socket", "{tmp}/none.sock"], ["pid_nftsm_robot", "--socket", "{tmp}/none.sock"],
+             ["{tmp}/notconfig.yaml", "--force"]],
+    "controllers": [["--dir", "{tmp}/nodir"], ["--dir"]],
     "reset-fault": [["--socket", "{tmp}/none.sock"]],
-    "stop": [["--socket", "{tmp}/none.sock"], []],
+    "stop": [["--socket", "{tmp}/none.sock"], [], ["--wait", "0"], ["--wait", "x", "--socket", "{tmp}/none.sock"]],
     "move": [["shoulder=10", "--socket", "{tmp}/none.sock"], ["shoulder", "--socket", "{tmp}/none.sock"],
              ["shoulder=ten"], ["a=1", "a=2"], ["a=inf"], ["a=1", "--wait", "0"], ["a=1", "--tolerance", "-1"]],
-    "follow": [["{tmp}/missing.yaml"], ["{tmp}"], ["{tmp}/missing.yaml", "--socket", "{tmp}/none.sock"]],
+    "follow": [["{tmp}/missing.yaml"], ["{tmp}"], ["{tmp}/missing.yaml", "--socket", "{tmp}/none.sock"],
+               ["{tmp}/missing.yaml", "--wait", "-1"], ["{tmp}/missing.yaml", "--tolerance", "0"]],
     "compare": [["{tmp}/missing.yaml"], [RUN], [CASE, "--controllers", "foo"], [CASE, "--controllers", ","], [],
                 ["--all", CASE], [CASE, "--format", "gif"], [CASE, "--robot", "{tmp}/missing.yaml"],
                 [CASE, "--json", "{tmp}/nodir/m.json"]],
@@ -308,7 +311,7 @@ def test_status_summary_of_a_recorded_reply():
     assert row["torque clamped [cycles]"] == ["0", "2"]
     loop = next(line for line in lines if line.startswith("loop:"))
     assert "101 overruns" in loop and "wake-up late p99 7.586 ms, max 12.170 ms" in loop
-    assert "bus sim0: received 437, unowned 0, rejected 0, send errors 0" in lines
+    assert f"bus sim0: received 437, foreign 0{FOREIGN}, rejected 0, send errors 0" in lines
 
 
 def test_status_summary_shows_what_the_bus_supervisor_measures():
@@ -316,7 +319,7 @@ def test_status_summary_shows_what_the_bus_supervisor_measures():
         "BusLoad": {"sim0": {"frames_per_s": 4010.0, "load": 0.5149, "admitted_load": 0.515, "limit": 0.8}},
         "BusErrors": {"sim0": {"error_frames": 3, "state": "error-passive", "bus_offs": 1}}}}
     lines = format_status(st).splitlines()
-    i = lines.index("bus sim0: received 437, unowned 0, rejected 0, send errors 0")
+    i = lines.index(f"bus sim0: received 437, foreign 0{FOREIGN}, rejected 0, send errors 0")
     assert lines[i + 1] == ("  load 51.5 % measured (4010 frames/s), admitted 51.5 %; error-passive, 3 error frames, "
                             "1 bus-offs")
 
@@ -418,4 +421,9 @@ def test_export_a_recording(recording, tmp_path):
     out = tmp_path / "r.csv"
     assert main(["export", str(recording), "--csv", str(out)]) == 0
     rows = out.read_text().splitlines()
-    assert len(rows) == 1501 and rows[0].split(",")[:3] == ["t", "cycle", "q0"] and len(rows[0].split(",")) == 20
+    head = rows[0].split(",")
+    assert len(rows) == 1501 and head[:4] == ["t_s", "cycle", "shoulder_q_deg", "elbow_q_deg"] and len(head) == 20
+    assert "elbow_tau_Nm" in head and "shoulder_qd_deg_s" in head
+    first = dict(zip(head, rows[1].split(",")))
+    assert float(first["shoulder_q_deg"]) == 0.0
+    assert float(first["shoulder_ref_deg"]) == pytest.approx(np.degrees(1e-4))      # rad in, degrees out

@@ -15,7 +15,6 @@ from ..config import detect_kind, load_run, load_section, run_to_plain, to_plain
 from ..schema import ConfigError, Issue, load_yaml
 from .common import add_command
 
-
 PROTOCOL_BLOCKS = ("cia402", "mit", "odrive")
 
 

@@ -215,6 +215,9 @@ def format_controllers(reply: dict, local: bool) -> str:
 
 def controllers(args: argparse.Namespace) -> int:
     extra = list(args.dir or [])
+    for d in extra:
+        if not Path(d).is_dir():
+            raise CliError(f"--dir {d}: no such folder")
     sock = args.socket or default_socket_path()
     reply: dict | None = None
     if not extra and os.path.exists(sock):

@@ -106,7 +106,10 @@ def format_status(st: dict, socket: str | None = None) -> str:
     lines = [identity(st, socket)]
     head = [str(st.get("state", "?"))]
     if st.get("controller"):
-        head.append(f"controller {st['controller']}")
+        c = f"controller {st['controller']}"
+        src = [str(x) for x in (st.get("controller_file"), st.get("controller_purpose") and
+                                f"purpose {st['controller_purpose']}") if x]
+        head.append(c + (f" ({', '.join(src)})" if src else ""))
     if isinstance(st.get("time"), (int, float)):
         t = f"t = {_num(st['time'], '.2f')} s"
         if isinstance(st.get("cycle"), int):
@@ -162,18 +165,67 @@ def format_status(st: dict, socket: str | None = None) -> str:
             parts.append(f"wake-up late p99 {_ms(lp['wake_s'], 'p99')}, max {_ms(lp['wake_s'], 'max')}")
         if isinstance(lp.get("cycle_s"), dict):
             parts.append(f"cycle p99 {_ms(lp['cycle_s'], 'p99')}")
+        if isinstance(lp.get("host_cycle_s"), dict):
+            parts.append(f"host share p99 {_ms(lp['host_cycle_s'], 'p99')}")
         if parts:
             lines.append("loop:    " + "; ".join(parts))
+        feedback = _feedback(lp)
+        if feedback:
+            lines.append("sync:    " + feedback)
+    mon = _monitors(st.get("monitors"))
+    if mon:
+        lines.append("watch:   " + mon)
     buses = st.get("buses")
     if isinstance(buses, dict):
         for name, b in buses.items():
             if isinstance(b, dict):
-                counts = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in b.items())
+                counts = ", ".join(f"{k.replace('_', ' ')} {v}" + (FOREIGN if k == "foreign" else "")
+                                   for k, v in b.items())
                 lines.append(f"bus {name}: {counts}")
                 seen = _bus_supervision(st.get("monitors"), name)
                 if seen:
                     lines.append(f"  {seen}")
     return "\n".join(lines)
+
+
+FOREIGN = " (frames no driver of this robot owns: the SYNC, other nodes)"
+
+
+def _feedback(lp: dict) -> str:
+    """How the loop meets its drives' feedback: the SYNC mode and what the reader had to do."""
+    parts = []
+    if lp.get("sync") is not None:
+        parts.append(str(lp["sync"]))
+    for key, label in (("feedback_waits", "feedback waits"), ("feedback_wait_timeouts", "timed out"),
+                       ("reads_past_next_sync", "reads past the next SYNC"),
+                       ("sample_count_corrections", "sample-count corrections"),
+                       ("extrapolated", "extrapolated"), ("reseeded", "reseeded")):
+        if isinstance(lp.get(key), int) and not isinstance(lp.get(key), bool):
+            parts.append(f"{label} {lp[key]}")
+    return ", ".join(parts)
+
+
+def _monitors(m: Any) -> str:
+    """The supervisor's watches that are not per bus: host stalls, the loop's rate, a second master."""
+    if not isinstance(m, dict):
+        return ""
+    parts = []
+    hs = m.get("HostStall")
+    if isinstance(hs, dict):
+        parts.append(f"host stall worst {_num(_ms_of(hs.get('worst_wake_delay_s')), '.1f')} ms of "
+                     f"{_num(_ms_of(hs.get('limit_s')), '.0f')} ms ({hs.get('tripped', 0)} trips)")
+    lr = m.get("LoopRate")
+    if isinstance(lr, dict) and _finite(lr.get("worst_fraction")):
+        parts.append(f"loop rate worst {_num(lr['worst_fraction'] * 100, '.0f')} % of cycles run "
+                     f"(limit {_num((lr.get('min_fraction') or 0) * 100, '.0f')} %)")
+    sm = m.get("SecondMaster")
+    if isinstance(sm, dict):
+        parts.append(f"second master {sm.get('detected') or 'none'}")
+    return "; ".join(parts)
+
+
+def _ms_of(x: Any) -> Any:
+    return x * 1e3 if _finite(x) else None
 
 
 def _bus_supervision(monitors: Any, bus: str) -> str:
