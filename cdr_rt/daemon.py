@@ -29,7 +29,7 @@ import numpy as np
 from drivers.session import BringupError
 
 from . import catalog
-from .config import RunConfig, load_run, load_section, run_to_plain
+from .config import RunConfig, load_run, load_section, run_to_plain, to_plain
 from .launch import Launched, StartupError, launch
 from .loop import ControlLoop
 from .recorder import Recorder
@@ -301,6 +301,7 @@ class Daemon:
         self.outputs: dict[str, str] = {}
         src = run.sources.get("controller")
         self.controller_file: str | None = str(Path(src).resolve()) if src and src != "<memory>" else None
+        self.gains_set_live: list[str] = []      # gains changed by `gains` requests since the file was loaded
         self.notifier = Notifier()
         self.stop_event = threading.Event()
         self.hup = threading.Event()
@@ -353,6 +354,8 @@ class Daemon:
             return self.swap(req.get("file"), name=req.get("name"), force=req.get("force") is True)
         if cmd == "controllers":
             return self.controllers()
+        if cmd == "gains":
+            return self.gains(req.get("set"))
         if cmd == "reset-fault":
             assert loop is not None       # the control socket serves only once the loop is launched
             return self.reset_fault()
@@ -362,7 +365,7 @@ class Daemon:
         handler = self.commands.get(cmd)
         if handler is not None:
             return handler(self, req)
-        known = ", ".join(["status", "swap", "controllers", "reset-fault", "stop", *self.commands])
+        known = ", ".join(["status", "swap", "controllers", "gains", "reset-fault", "stop", *self.commands])
         return {"ok": False, "error": f"unknown command {cmd!r}; known: {known}"}
 
     def reset_fault(self, timeout: float = 10.0) -> dict:
@@ -402,6 +405,36 @@ class Daemon:
         return {"ok": True, "controllers": [e.as_dict() for e in entries], "running": running,
                 "joints": [j.name for j in self.run.robot.joints],
                 "search": [str(d) for d in catalog.search_dirs(self.controller_dirs())]}
+
+    def gains(self, changes: Any = None) -> dict:
+        """The running controller's gains ({"cmd": "gains"}), or a bumpless swap to the same law with some
+        changed ({"set": {"kp": [90, 60]}}): validated as a controller file is, refused as a swap is."""
+        loop = self.loop
+        assert loop is not None
+        c = loop.controller_cfg
+        current = {k: list(v) if isinstance(v, tuple) else v for k, v in to_plain(c.gains).items()
+                   if isinstance(v, (tuple, list)) or (isinstance(v, (int, float)) and not isinstance(v, bool))}
+        if changes is None:
+            return {"ok": True, "controller": c.type, "gains": current, "set_live": list(self.gains_set_live)}
+        if not isinstance(changes, dict) or not changes:
+            return {"ok": False, "error": 'gains: "set" must map gain names to values, e.g. {"kp": [90, 60]}'}
+        unknown = [k for k in changes if k not in current]
+        if unknown:
+            return {"ok": False, "error": f"gains: {c.type} has no gain {', '.join(map(repr, unknown))}; its gains: "
+                                          f"{', '.join(current)}"}
+        plain = {"type": c.type, "gains": {**to_plain(c.gains), **changes}, "estimation": to_plain(c.estimation),
+                 "bumpless_time": c.bumpless_time, **({"purpose": c.purpose} if c.purpose else {})}
+        label = f"gains {', '.join(changes)} set live"
+        try:
+            cfg = load_section("controller", f"<{label}>", loop.n, data=plain, lines={})
+        except ConfigError as exc:
+            msg = "; ".join(str(i) for i in exc.issues)
+            log.error("%s refused: %s", label, msg)
+            return {"ok": False, "error": msg}
+        reply = self.swap(label, cfg=cfg, force=c.purpose == "study")     # (the law already running)
+        if reply.get("ok"):
+            self.gains_set_live = sorted({*self.gains_set_live, *changes})
+        return reply
 
     def swap(self, path: Any, cfg=None, name: Any = None, force: bool = False) -> dict:
         """Validate off the control thread, switch at a cycle boundary; a rejected file changes nothing,
@@ -450,7 +483,9 @@ class Daemon:
         rec = {"controller": cfg.type, "cycle": req.cycle, "file": path, "purpose": cfg.purpose,
                **({"forced": True} if force and cfg.purpose == "study" else {})}
         self.swap_log.append(rec)
-        self.controller_file = str(Path(path).resolve()) if isinstance(path, str) and path else self.controller_file
+        if isinstance(path, str) and Path(path).is_file() and path != self.run_path:
+            self.controller_file = str(Path(path).resolve())
+            self.gains_set_live = []
         log.info("swapped to %s (%s) at cycle %d", cfg.type, path, req.cycle)
         return {**req.answer(), **rec}
 
@@ -487,6 +522,7 @@ class Daemon:
         src = new.sources.get("controller")
         if res.get("ok") and src:
             self.controller_file = str(Path(src).resolve())
+            self.gains_set_live = []
         log.info("SIGHUP: %s", res)
 
     def _refresh_status(self) -> None:
@@ -495,6 +531,8 @@ class Daemon:
         st["joints"] = [j.name for j in self.run.robot.joints]
         st["controller_file"] = self.controller_file
         st["controller_purpose"] = self.loop.controller_cfg.purpose
+        if self.gains_set_live:
+            st["gains_set_live"] = list(self.gains_set_live)
         for b in (st.get("buses") or {}).values():   # frames on the bus that no driver of this robot owns
             if isinstance(b, dict) and "unowned" in b:
                 b["foreign"] = b.pop("unowned")

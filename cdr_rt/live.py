@@ -11,6 +11,13 @@ layout (configs/foxglove/cdr-rt.json, `layout()`) opens a live run and a recordi
 
 Nothing is encoded while no client subscribes. Faults reach `event()` on the control thread
 (the loop's on_fault callbacks): they are queued there and published by the drain thread.
+
+Given the daemon's request handler (`commands`), the view also acts, through exactly the requests and
+validation of the control socket (cdr_rt.daemon.Daemon.handle): Foxglove services `/cdr_rt/swap`,
+`/cdr_rt/reset_fault`, `/cdr_rt/move`, `/cdr_rt/follow`, `/cdr_rt/stop` (JSON requests, the daemon's
+reply as the response, a refusal as the call's error), and the running controller's gains as
+parameters (`controller.gains.NAME`, one value per joint; setting one is a bumpless swap to the running
+law with that gain changed, refused as a swap would be).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +49,46 @@ log = logging.getLogger(__name__)
 
 HOST = "127.0.0.1"
 INSTALL_HINT = "the live view needs the `live` extra: pip install 'cdr-rt[live]' (foxglove-sdk)"
+SUBPROTOCOL = "foxglove.sdk.v1"
+SDK_LOGGER = "foxglove.websocket.server"
+HANDSHAKE_HINT = (f"the live view speaks the WebSocket subprotocol {SUBPROTOCOL} (foxglove-sdk's server); a "
+                  "client that asks only for another (foxglove.websocket.v1: older Foxglove Studio, the "
+                  "ws-protocol example clients) is refused with HTTP 400: use the Foxglove app's 'Foxglove "
+                  "WebSocket' connection (docs/live.md)")
+
+# service name -> (the control-socket command, the request's JSON schema)
+SERVICES: dict[str, tuple[str, dict]] = {
+    "/cdr_rt/swap": ("swap", {"type": "object", "properties": {
+        "name": {"type": "string", "description": "a controller's name (cdr-rt controllers)"},
+        "file": {"type": "string", "description": "or a controller file on the robot PC"},
+        "force": {"type": "boolean", "description": "swap to a purpose: study controller anyway"}}}),
+    "/cdr_rt/reset_fault": ("reset-fault", {"type": "object", "properties": {}}),
+    "/cdr_rt/move": ("setpoint", {"type": "object", "properties": {
+        "q_deg": {"type": "object", "description": "joint name (or index) -> target [deg]",
+                  "additionalProperties": {"type": "number"}}}, "required": ["q_deg"]}),
+    "/cdr_rt/follow": ("trajectory", {"type": "object", "properties": {
+        "file": {"type": "string", "description": "a trajectory file on the robot PC"},
+        "waypoints": {"type": "array", "description": "or the waypoints: [{t: S, q_deg: [...]}, ...]"}}}),
+    "/cdr_rt/stop": ("stop", {"type": "object", "properties": {}}),
+}
+GAIN_PREFIX = "controller.gains."
+
+
+class HandshakeHint(logging.Filter):
+    """foxglove-sdk logs a refused WebSocket handshake as `Dropping client ...: handshake failed` and no
+    more; the usual cause is a client asking for another subprotocol. One line then says which to use."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        if "handshake failed" in msg and HANDSHAKE_HINT not in msg:
+            record.msg, record.args = f"{msg}: {HANDSHAKE_HINT}", ()
+        return True
+
+
+def hint_handshakes() -> None:
+    lg = logging.getLogger(SDK_LOGGER)
+    if not any(isinstance(f, HandshakeHint) for f in lg.filters):
+        lg.addFilter(HandshakeHint())
 
 
 class LiveUnavailable(RuntimeError):
@@ -73,10 +121,18 @@ def live_state_schema(n: int) -> dict:
 
 
 class _Subscribers:
-    """A foxglove ServerListener that counts who subscribes to what (called on the server's thread)."""
+    """A foxglove ServerListener (called on the server's thread): counts who subscribes to what, and
+    answers parameter requests from the running controller's gains."""
 
-    def __init__(self):
+    def __init__(self, view: LiveView | None = None):
         self.topics: dict[str, set] = collections.defaultdict(set)
+        self.view = view
+
+    def on_get_parameters(self, client, param_names, request_id=None):
+        return self.view.parameters(param_names) if self.view is not None else []
+
+    def on_set_parameters(self, client, parameters, request_id=None):
+        return self.view.set_parameters(parameters) if self.view is not None else []
 
     def on_subscribe(self, client, channel) -> None:
         self.topics[channel.topic].add(client.id)
@@ -92,15 +148,27 @@ class LiveView:
     """A telemetry-drain sink (rows, tick, event, close) publishing to its own Foxglove server."""
 
     def __init__(self, n_joints: int, joint_names: list[str], port: int = 8765, rate_hz: float = 50.0,
-                 robot: str = "cdr-rt"):
+                 robot: str = "cdr-rt", commands: Callable[[dict], dict] | None = None):
         fg, LogChannel, self._Log, self._LogLevel, self._Timestamp = _foxglove()
+        import foxglove.websocket as ws  # noqa: PLC0415 - optional extra
+
+        self._ws = ws
         self.n = n_joints
         self.rate_hz = rate_hz
         self.ctx = fg.Context()
-        self.subscribers = _Subscribers()
+        self.commands = commands
+        self.subscribers = _Subscribers(self)
+        self.calls: list[tuple[str, dict, dict]] = []     # (service, request, reply): what clients asked
+        self._gains_seen: dict | None = None
+        self._next_gains_check = 0.0
+        hint_handshakes()
+        extra: dict[str, Any] = {}
+        if commands is not None:
+            extra = {"capabilities": [ws.Capability.Services, ws.Capability.Parameters],
+                     "supported_encodings": ["json"], "services": self._services(fg, ws)}
         try:
             self.server = fg.start_server(name=f"cdr-rt {robot}", host=HOST, port=port, context=self.ctx,
-                                          server_listener=self.subscribers)
+                                          server_listener=self.subscribers, **extra)
         except Exception as exc:  # the SDK raises RuntimeError (address in use, ...)
             raise LiveUnavailable(f"live view: cannot listen on {HOST}:{port}: {exc}") from None
         meta = channel_metadata(joint_names, robot)
@@ -119,6 +187,99 @@ class LiveView:
     @property
     def port(self) -> int:
         return self.server.port
+
+    # -------------------------------------------------------------- acting: services and parameters
+    def _services(self, fg, ws) -> list:
+        out = []
+        for name, (cmd, schema) in SERVICES.items():
+            req = ws.MessageSchema(encoding="json", schema=fg.Schema(
+                name=f"cdr_rt.{cmd}.Request", encoding="jsonschema", data=json.dumps(schema).encode()))
+            resp = ws.MessageSchema(encoding="json", schema=fg.Schema(
+                name="cdr_rt.Reply", encoding="jsonschema", data=json.dumps({"type": "object"}).encode()))
+            out.append(ws.Service(name, schema=ws.ServiceSchema(f"cdr_rt.{cmd}", request=req, response=resp),
+                                  handler=self._handler(name, cmd)))
+        return out
+
+    def _handler(self, service: str, cmd: str) -> Callable[[Any], bytes]:
+        def handle(request) -> bytes:
+            reply = self.call(service, cmd, bytes(request.payload))
+            if not reply.get("ok"):
+                raise RuntimeError(str(reply.get("error", "refused")))   # the SDK sends it as the call's error
+            return json.dumps(reply, default=str).encode()
+        return handle
+
+    def call(self, service: str, cmd: str, payload: bytes) -> dict:
+        """A service request as the control socket takes it: a JSON object, the command named by the
+        service, then the daemon's handler (its validation, its one answer)."""
+        try:
+            req = json.loads(payload or b"{}")
+        except (ValueError, UnicodeDecodeError) as exc:
+            reply = {"ok": False, "error": f"{service}: the request is not JSON: {exc}"}
+        else:
+            if not isinstance(req, dict):
+                reply = {"ok": False, "error": f"{service}: expected a JSON object, got {req!r}"}
+            elif self.commands is None:
+                reply = {"ok": False, "error": "the live view is not connected to a daemon"}
+            else:
+                req = {**req, "cmd": cmd}
+                try:
+                    reply = self.commands(req)
+                except Exception as exc:  # never let a client's call take the server thread down
+                    log.exception("live view: %s", service)
+                    reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        self.calls.append((service, req if isinstance(req, dict) else {}, reply))
+        log.info("live view: %s -> %s", service, "ok" if reply.get("ok") else reply.get("error"))
+        return reply
+
+    def _gains(self) -> dict[str, Any]:
+        if self.commands is None:
+            return {}
+        reply = self.commands({"cmd": "gains"})
+        return reply.get("gains") or {} if reply.get("ok") else {}
+
+    def _as_parameters(self, gains: dict[str, Any], names: list[str] | None = None) -> list:
+        P, T = self._ws.Parameter, self._ws.ParameterType
+        out = []
+        for k, v in gains.items():
+            if names and GAIN_PREFIX + k not in names:
+                continue
+            if isinstance(v, list):
+                out.append(P(GAIN_PREFIX + k, value=[float(x) for x in v], type=T.Float64Array))
+            else:
+                out.append(P(GAIN_PREFIX + k, value=float(v), type=T.Float64))
+        return out
+
+    def parameters(self, names: list[str]) -> list:
+        return self._as_parameters(self._gains(), list(names))
+
+    def set_parameters(self, parameters: list) -> list:
+        """Changed gains, in one swap to the running law with them (validated as a controller file is)."""
+        changes: dict[str, Any] = {}
+        for p in parameters:
+            if not p.name.startswith(GAIN_PREFIX):
+                log.warning("live view: parameter %s is not a gain (%s...); not set", p.name, GAIN_PREFIX)
+                continue
+            v = p.get_value()
+            changes[p.name[len(GAIN_PREFIX):]] = list(v) if isinstance(v, (list, tuple)) else v
+        if changes and self.commands is not None:
+            reply = self.commands({"cmd": "gains", "set": changes})
+            self.calls.append(("parameters", {"set": changes}, reply))
+            if not reply.get("ok"):
+                log.error("live view: setting %s refused: %s", ", ".join(changes), reply.get("error"))
+                self.server.publish_status(f"gains not set: {reply.get('error')}", self._ws.StatusLevel.Error)
+        gains = self._gains()
+        self._gains_seen = gains
+        return self._as_parameters(gains)
+
+    def _publish_gains_if_changed(self, now: float) -> None:
+        """A swap from anywhere (the socket, SIGHUP) shows in a client's parameters within a second."""
+        if self.commands is None or now < self._next_gains_check:
+            return
+        self._next_gains_check = now + 1.0
+        gains = self._gains()
+        if gains and gains != self._gains_seen:
+            self._gains_seen = gains
+            self.server.publish_parameter_values(self._as_parameters(gains))
 
     @property
     def url(self) -> str:
@@ -160,6 +321,7 @@ class LiveView:
             self.published += 1
 
     def tick(self, now: float) -> None:
+        self._publish_gains_if_changed(now)
         while self._events:
             kind, detail, data, fault, ns = self._events.popleft()
             payload = {"kind": kind, "detail": detail, "data": data or {}}
@@ -232,4 +394,4 @@ def write_layout(path: str | Path) -> Path:
 
 
 __all__ = ["live_state_schema", "LiveView", "LiveUnavailable", "layout", "layout_json", "write_layout", "LOG_TOPIC",
-           "INSTALL_HINT"]
+           "INSTALL_HINT", "SERVICES", "SUBPROTOCOL", "HandshakeHint", "hint_handshakes"]

@@ -113,6 +113,12 @@ class FoxgloveSession:
         self.channels: dict[int, dict] = {}         # channel id -> advertisement
         self.subs: dict[int, dict] = {}              # subscription id -> channel
         self.messages: dict[str, list[tuple[int, bytes]]] = {}
+        self.services: dict[str, dict] = {}           # name -> advertisement {id, name, type, request, ...}
+        self.responses: dict[int, tuple[str, bytes]] = {}   # call id -> ("ok", payload) or ("error", message)
+        self.parameters: dict[str, list[dict]] = {}   # request id -> parameterValues' parameters
+        self.published_parameters: list[list[dict]] = []   # unsolicited parameterValues (after a change)
+        self.statuses: list[dict] = []
+        self._call_id = 0
 
     def pump(self, until, timeout: float = 10.0) -> None:
         """Handle messages until `until(self)` is true (a deadline, never a sleep)."""
@@ -132,6 +138,21 @@ class FoxgloveSession:
                 elif msg.get("op") == "unadvertise":
                     for cid in msg["channelIds"]:
                         self.channels.pop(cid, None)
+                elif msg.get("op") == "advertiseServices":
+                    for sv in msg["services"]:
+                        self.services[sv["name"]] = sv
+                elif msg.get("op") == "serviceCallFailure":
+                    self.responses[msg["callId"]] = ("error", msg["message"].encode())
+                elif msg.get("op") == "parameterValues":
+                    if msg.get("id"):
+                        self.parameters[msg["id"]] = msg["parameters"]
+                    else:
+                        self.published_parameters.append(msg["parameters"])
+                elif msg.get("op") == "status":
+                    self.statuses.append(msg)
+            elif op == 0x2 and data[:1] == b"\x03":           # a service call's response
+                _sid, call_id, n = struct.unpack_from("<III", data, 1)
+                self.responses[call_id] = ("ok", data[13 + n:])
             elif op == 0x2 and data[:1] == b"\x01":
                 sid, log_time = struct.unpack_from("<IQ", data, 1)
                 ch = self.subs.get(sid)
@@ -149,6 +170,30 @@ class FoxgloveSession:
             self.subs[sid] = ch
             subs.append({"id": sid, "channelId": ch["id"]})
         self.ws.send_json({"op": "subscribe", "subscriptions": subs})
+
+    def call(self, service: str, request: dict, timeout: float = 10.0) -> tuple[str, bytes]:
+        """Call an advertised service with a JSON request (binary op 0x02); ("ok", response) or
+        ("error", the server's message)."""
+        self.pump(lambda s: service in s.services, timeout)
+        self._call_id += 1
+        cid = self._call_id
+        enc = b"json"
+        self.ws._send(0x2, struct.pack("<BIII", 0x02, self.services[service]["id"], cid, len(enc)) + enc
+                      + json.dumps(request).encode())
+        self.pump(lambda s: cid in s.responses, timeout)
+        return self.responses[cid]
+
+    def get_parameters(self, names: list[str], timeout: float = 10.0) -> list[dict]:
+        rid = f"get{len(self.parameters)}"
+        self.ws.send_json({"op": "getParameters", "parameterNames": names, "id": rid})
+        self.pump(lambda s: rid in s.parameters, timeout)
+        return self.parameters[rid]
+
+    def set_parameters(self, params: list[dict], timeout: float = 10.0) -> list[dict]:
+        rid = f"set{len(self.parameters)}"
+        self.ws.send_json({"op": "setParameters", "parameters": params, "id": rid})
+        self.pump(lambda s: rid in s.parameters, timeout)
+        return self.parameters[rid]
 
     def close(self) -> None:
         self.ws.close()

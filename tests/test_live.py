@@ -2,21 +2,26 @@
 messages; the shipped layout is the one cdr_rt.live builds."""
 
 import json
+import logging
 import os
 import re
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
 from cdr_rt import paths
 from cdr_rt.cli import main
-from cdr_rt.live import LiveView, layout_json
+from cdr_rt.daemon import Daemon
+from cdr_rt.live import SDK_LOGGER, SUBPROTOCOL, LiveView, layout_json
+from cdr_rt.setpoints import SetpointCommands
 from cdr_rt.telemetry import Ring
 from test_daemon import wait_for, write_run
 
-from helpers import ROOT
-from live_client import FoxgloveSession, validate
+from helpers import ROOT, started
+from live_client import FoxgloveSession, WsClient, validate
 
 foxglove = pytest.importorskip("foxglove", reason="the live view needs the `live` extra (foxglove-sdk)")
 
@@ -95,4 +100,72 @@ def test_faults_reach_a_client_from_the_drain_thread_not_the_caller():
         assert b"stale_feedback" in s.messages["/cdr_rt/log"][0][1]         # a foxglove.Log (protobuf) text
     finally:
         s.close()
+        lv.close()
+
+
+@pytest.fixture
+def acting(launched, monkeypatch, tmp_path):
+    """A lockstep daemon whose control thread is a thread here, with a live view wired to its requests."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
+    L = started(launched)
+    d = Daemon(None, L.loop.run_cfg, console=False)
+    d.loop = L.loop
+    SetpointCommands(L.loop.run_cfg).install(d)
+    lv = LiveView(2, ["shoulder", "elbow"], port=0, commands=d.handle).bind(L.loop.ring)
+    stop = threading.Event()
+
+    def control():
+        while not stop.is_set():
+            L.loop.cycle()
+            time.sleep(0.0002)          # (lockstep: let the server's threads in)
+    t = threading.Thread(target=control, daemon=True)
+    t.start()
+    s = FoxgloveSession("127.0.0.1", lv.port)
+    yield s, lv, d, L
+    s.close()
+    stop.set()
+    t.join(timeout=10)
+    lv.close()
+
+
+def test_a_client_acts_through_the_services_and_the_parameters(acting):
+    s, lv, d, L = acting
+    s.pump(lambda s: s.server_info is not None and {"/cdr_rt/swap", "/cdr_rt/move", "/cdr_rt/stop",
+                                                      "/cdr_rt/reset_fault", "/cdr_rt/follow"} <= set(s.services))
+    assert {"services", "parameters"} <= set(s.server_info["capabilities"])
+    # a study controller is refused as on the control socket: the call's error says why, nothing changes
+    kind, msg = s.call("/cdr_rt/swap", {"name": "pid_nftsm"})
+    assert kind == "error" and b"study controller" in msg and L.loop.controller_cfg.type == "pid_nftsm"
+    assert L.loop.controller_cfg.purpose == "robot"
+    kind, body = s.call("/cdr_rt/swap", {"name": "tde_pd_robot"})
+    assert kind == "ok" and json.loads(body)["controller"] == "tde_pd" and L.loop.controller_cfg.type == "tde_pd"
+    kind, body = s.call("/cdr_rt/move", {"q_deg": {"shoulder": 2.0}})
+    assert kind == "ok" and json.loads(body)["target_deg"]["shoulder"] == pytest.approx(2.0)
+    kind, msg = s.call("/cdr_rt/move", {"q_deg": {"wrist": 2.0}})
+    assert kind == "error" and b"wrist" in msg
+    # the running gains as parameters; a set is a validated, bumpless swap
+    got = {p["name"]: p["value"] for p in s.get_parameters([])}
+    assert got["controller.gains.kp"] == [400.0, 400.0] and got["controller.gains.mbar"] == [0.15, 0.09]
+    after = {p["name"]: p["value"] for p in s.set_parameters([{"name": "controller.gains.kp", "value": [300.0, 350.0],
+                                                               "type": "float64_array"}])}
+    assert after["controller.gains.kp"] == [300.0, 350.0] and L.loop.controller_cfg.gains.kp == (300.0, 350.0)
+    assert d.gains_set_live == ["kp"]
+    s.set_parameters([{"name": "controller.gains.mbar", "value": [-1.0, 0.1], "type": "float64_array"}])
+    assert L.loop.controller_cfg.gains.mbar == (0.15, 0.09)            # refused: Mbar > 0
+    assert any(c[0] == "parameters" and not c[2]["ok"] and "mbar" in c[2]["error"] for c in lv.calls)
+    kind, body = s.call("/cdr_rt/stop", {})
+    assert kind == "ok" and d.stop_event.is_set()
+
+
+def test_a_client_asking_for_another_subprotocol_is_told_which_to_use(caplog):
+    lv = LiveView(2, ["a", "b"], port=0)
+    try:
+        with caplog.at_level(logging.ERROR, logger=SDK_LOGGER):
+            with pytest.raises(ConnectionError, match="400"):
+                WsClient("127.0.0.1", lv.port, subprotocol="foxglove.websocket.v1")
+            wait_for(lambda: any("handshake failed" in m for m in caplog.messages), what="the SDK's log line")
+        line = next(m for m in caplog.messages if "handshake failed" in m)
+        assert SUBPROTOCOL in line and "foxglove.websocket.v1" in line and "docs/live.md" in line
+        assert WsClient("127.0.0.1", lv.port).subprotocol == SUBPROTOCOL     # the one it speaks
+    finally:
         lv.close()

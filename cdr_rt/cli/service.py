@@ -48,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
     if args.live or args.live_port is not None or cfg.live.enabled:
         port = cfg.live.port if args.live_port is None else args.live_port
         try:
-            live = LiveView(cfg.n_joints, [j.name for j in cfg.robot.joints], port, cfg.live.rate_hz, cfg.robot.name)
+            live = LiveView(cfg.n_joints, [j.name for j in cfg.robot.joints], port, cfg.live.rate_hz, cfg.robot.name,
+                            commands=lambda req: daemon.handle(req) if daemon.loop is not None else
+                            {"ok": False, "error": "the daemon is still starting"})
         except LiveUnavailable as exc:
             raise CliError(str(exc), 1) from None
 

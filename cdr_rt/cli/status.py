@@ -107,8 +107,11 @@ def format_status(st: dict, socket: str | None = None) -> str:
     head = [str(st.get("state", "?"))]
     if st.get("controller"):
         c = f"controller {st['controller']}"
+        live = st.get("gains_set_live")
         src = [str(x) for x in (st.get("controller_file"), st.get("controller_purpose") and
-                                f"purpose {st['controller_purpose']}") if x]
+                                f"purpose {st['controller_purpose']}",
+                                isinstance(live, list) and live and f"gains set live: {', '.join(map(str, live))}")
+               if x]
         head.append(c + (f" ({', '.join(src)})" if src else ""))
     if isinstance(st.get("time"), (int, float)):
         t = f"t = {_num(st['time'], '.2f')} s"
