@@ -1,18 +1,25 @@
-# Each target creates or refreshes .venv (re-installing when pyproject.toml changes).
-PYTHON ?= python3
-VENV   := .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed-stamp
+# Each target creates or refreshes .venv (re-installing when pyproject.toml changes). `make run`
+# installs what running needs (the `run` extra: the daemon, the compiled law, recordings, the live
+# view); the other targets add the test tools, the study's figures, benchmarks (the `all` extra).
+PYTHON    ?= python3
+VENV      ?= .venv
+BIN       := $(VENV)/bin
+RUN_STAMP := $(VENV)/.run-stamp
+STAMP     := $(VENV)/.installed-stamp
 
 .PHONY: run test lint fuzz bench clean
 
-$(STAMP): pyproject.toml
+$(RUN_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[run]'
+	touch $(RUN_STAMP)
+
+$(STAMP): $(RUN_STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[all]'
 	touch $(STAMP)
 
-run: $(STAMP)
+run: $(RUN_STAMP)
 	$(BIN)/cdr-rt run
 
 # The checked habits (pyproject's [tool.ruff] and [tool.mypy]) before the tests: fail fast.

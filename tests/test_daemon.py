@@ -144,6 +144,8 @@ def test_daemon_lifecycle(tmp_path):
         assert not r["ok"] and "gains.rho1" in r["error"]
         r = request(str(sock), {"cmd": "swap", "file": str(tmp_path / "missing.yaml")})
         assert not r["ok"] and "file not found" in r["error"]
+        r = request(str(sock), {"cmd": "swap", "name": "tde_pd"})          # by name: a study controller
+        assert not r["ok"] and "study controller" in r["error"] and "tde_pd_robot" in r["error"]
         # (status is a snapshot at most 0.1 s old: wait for the next one)
         s3 = wait_for(lambda: (st := status(sock)) and st["cycle"] > s2["cycle"] and st, what="cycles")
         assert s3["controller"] == "pid" and s3["fault"] is None
@@ -172,6 +174,10 @@ def test_daemon_lifecycle(tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert "SIGHUP" in err and "rejected" in err
+    # off a terminal (stdout is a file here) the start line and the end summary are still written
+    start, end = out.splitlines()[:2]
+    assert start.startswith("cdr-rt: running pid") and f"socket {sock}" in start and f"record {rec}" in start
+    assert end.startswith("cdr-rt: ran ") and "shoulder " in end and "elbow " in end and "overruns" in end
     notify.pump(0.2)
     assert notify.has("STOPPING=1")
     summ = json.loads(summary.read_text())
