@@ -34,6 +34,31 @@ def test_every_package_is_listed_in_pyproject():
     assert not listed - code - data, f"{sorted(listed - code - data)} are listed but do not exist"
 
 
+def _extra(name: str, extras: dict[str, list[str]]) -> set[str]:
+    """The distributions an extra pulls in, through the cdr-rt[...] self-references."""
+    out: set[str] = set()
+    for req in extras[name]:
+        if req.startswith("cdr-rt["):
+            for sub in req[len("cdr-rt["):-1].split(","):
+                out |= _extra(sub, extras)
+        else:
+            out.add(req.split(">")[0].split("=")[0].split("[")[0].strip())
+    return out
+
+
+def test_make_run_installs_what_running_needs_and_make_test_the_tools():
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    run, full = _extra("run", extras), _extra("all", extras)
+    assert {"numba", "mcap", "foxglove-sdk"} <= run                      # the compiled law, --record, --live
+    assert not run & {"pytest", "hypothesis", "mypy", "ruff", "distributed", "matplotlib", "scipy"}
+    assert run < full and {"pytest", "pytest-xdist", "mypy", "ruff"} <= full
+    make = (ROOT / "Makefile").read_text()
+    assert "run: $(RUN_STAMP)\n" in make and "-e '.[run]'" in make and "-e '.[all]'" in make
+    for target in ("test", "lint"):
+        assert f"\n{target}: " in make
+    assert "lint: $(STAMP)" in make and "test: lint\n" in make
+
+
 def test_every_shipped_config_is_package_data():
     globs = SETUPTOOLS["package-data"]["cdr_rt.configs"]
     shipped = {p for g in globs for p in CONFIGS.glob(g)}
