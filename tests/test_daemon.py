@@ -175,9 +175,9 @@ def test_daemon_lifecycle(tmp_path):
     assert proc.returncode == 0, err
     assert "SIGHUP" in err and "rejected" in err
     # off a terminal (stdout is a file here) the start line and the end summary are still written
-    start, end = out.splitlines()[:2]
-    assert start.startswith("cdr-rt: running pid") and f"socket {sock}" in start and f"record {rec}" in start
-    assert end.startswith("cdr-rt: ran ") and "shoulder " in end and "elbow " in end and "overruns" in end
+    first, last = out.splitlines()[:2]
+    assert first.startswith("cdr-rt: running pid") and f"socket {sock}" in first and f"record {rec}" in first
+    assert last.startswith("cdr-rt: ran ") and "shoulder " in last and "elbow " in last and "overruns" in last
     notify.pump(0.2)
     assert notify.has("STOPPING=1")
     summ = json.loads(summary.read_text())
