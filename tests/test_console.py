@@ -152,3 +152,21 @@ def test_the_controllers_table_marks_the_running_one():
     assert lines[0].startswith("running: tde_pd from /c/tde_pd_robot.yaml (purpose robot); robot joints: a, b, c")
     assert lines[2].startswith("*  tde_pd_robot") and " any " in lines[2]
     assert "study" in lines[3] and "(cannot run here: expected one value per joint (3), got 2) paper" in lines[3]
+
+
+def test_a_missing_extra_is_one_line_naming_it_and_a_closed_pipe_is_quiet(monkeypatch, capsys):
+    import cdr_rt.cli.recordings as R  # noqa: PLC0415 - the module whose handler is replaced
+
+    def no_matplotlib(args):
+        raise ModuleNotFoundError("No module named 'matplotlib'", name="matplotlib")
+    monkeypatch.setattr(R, "plot", no_matplotlib)
+    assert main(["plot", "x.mcap"]) == 1
+    err = capsys.readouterr().err
+    assert err == ("error: plot needs matplotlib, from the `plot` extra: pip install 'cdr-rt[plot]' (`make run` "
+                   "installs the run extra only; `make test`'s .venv has every extra)\n")
+
+    def closed(args):
+        raise BrokenPipeError(32, "Broken pipe")
+    monkeypatch.setattr(R, "plot", closed)
+    monkeypatch.setattr(sys, "stdout", sys.stdout)        # main() drops stdout on a closed pipe: restored after
+    assert main(["plot", "x.mcap"]) == 141 and capsys.readouterr().err == ""

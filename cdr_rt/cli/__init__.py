@@ -44,6 +44,13 @@ from .common import CliError, HelpFormatter
 
 GROUPS = (configs, service, motion, study, margin, tools, recordings, bringup)
 EXIT_BUG = 1           # what an uncaught exception gives; the message says it is a bug
+EXIT_PIPE = 141        # stdout closed by the reader (`cdr-rt check ... | head`): 128 + SIGPIPE, as a shell's
+
+# an optional dependency's top-level module -> the extra that installs it (pyproject.toml); `make run`
+# installs the `run` extra only, so a command that needs another one says which
+EXTRAS = {"matplotlib": "plot", "mcap": "record", "foxglove": "live", "numba": "sim", "scipy": "bench",
+          "canopen": "bench", "distributed": "clusters", "dask": "clusters", "hypothesis": "test",
+          "odrive_can": "test", "cantools": "test"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,11 +89,22 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         _error("interrupted")
         return 130
+    except BrokenPipeError:
+        try:
+            sys.stdout = open(os.devnull, "w")     # nothing more to write to; no second error at exit
+        except OSError:
+            pass
+        return EXIT_PIPE
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
         _error(f"{where}{exc.strerror or exc}")
         return 1
     except Exception as exc:
+        top = (exc.name or "").split(".")[0] if isinstance(exc, ModuleNotFoundError) else ""
+        if top in EXTRAS:
+            _error(f"{args.cmd} needs {top}, from the `{EXTRAS[top]}` extra: pip install 'cdr-rt[{EXTRAS[top]}]' "
+                   f"(`make run` installs the run extra only; `make test`'s .venv has every extra)")
+            return 1
         if os.environ.get("CDR_RT_TRACEBACK"):
             raise
         _error(f"unexpected {type(exc).__name__}: {exc} (a bug in cdr-rt {__version__}: please report it; "
