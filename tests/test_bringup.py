@@ -240,6 +240,7 @@ def test_identify_finds_the_plants_inertia_and_an_mbar_that_runs_case_1(tmp_path
         assert j.band_hz[1] <= 0.2 * j.cable_hz + 1e-9 and j.fit.r2 > 0.99
     tuned = load_section("controller", out, 2)
     assert np.allclose(tuned.gains.mbar, res.recommended, rtol=1e-3)
+    assert tuned.purpose == "robot"                          # identified on the robot: for the robot
     identified = load_run(tmp_path / "model.yaml")          # the model for `cdr-rt tune` / `cdr-rt margin`
     assert identified.robot.plant.motor == res.model_run.robot.plant.motor
     assert identified.controller.gains.mbar == tuned.gains.mbar

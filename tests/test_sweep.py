@@ -92,6 +92,7 @@ def test_tune_is_no_worse_than_the_paper_and_loads(tmp_path, capsys):
     S.write_controller(out, tuned.controller)
     assert main(["check", str(out)]) == 0                  # `cdr-rt check` accepts it
     cfg = load_section("controller", out, 2)                # `cdr-rt swap` loads it the same way
+    assert cfg.purpose == (tuned.controller.purpose or "study")   # the catalog says what it is for
     paper = simulate(base, record=False).metrics[0]
     mine = simulate(with_overrides(base, {"controller.gains": S.to_plain(cfg.gains)}), record=False).metrics[0]
     assert S.score(mine) <= S.score(paper) * (1 + 1e-9)

@@ -226,7 +226,7 @@ def corrected_plant(run: RunConfig, found: Sequence[JointIdentification], notes:
 def write_controller(path: Path, cfg: ControllerConfig, mbar: Sequence[float], header: str) -> Path:
     gains = to_plain(cfg.gains)
     gains["mbar"] = [float(f"{m:.4g}") for m in mbar]
-    plain = {"type": cfg.type, "gains": gains, "estimation": to_plain(cfg.estimation),
+    plain = {"purpose": "robot", "type": cfg.type, "gains": gains, "estimation": to_plain(cfg.estimation),
              "bumpless_time": cfg.bumpless_time}
     text = "".join(f"# {line}\n" for line in header.splitlines()) + yaml.safe_dump(plain, sort_keys=False,
                                                                                  default_flow_style=None)
