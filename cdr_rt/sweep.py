@@ -362,6 +362,7 @@ def tune(base: RunConfig, executor, log: Callable[[str], None] = print, rounds: 
 
 
 def write_controller(path: Path, cfg) -> None:
-    data = {"purpose": cfg.purpose or "study", "type": cfg.type, "gains": to_plain(cfg.gains), "estimation": to_plain(cfg.estimation)}
+    data = {"purpose": cfg.purpose or "study", "type": cfg.type, "gains": to_plain(cfg.gains),
+            "estimation": to_plain(cfg.estimation)}
     path.write_text("# written by cdr-rt tune (paper section 3.4, on the simulator)\n"
                     + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
