@@ -21,8 +21,9 @@ HANDSHAKE_TIMEOUT = 2.0     # [s] for the server's `< hi >` and `< ok >`
 ERROR_WINDOW = 0.05         # [s] socketcand answers a bad BCM command with `< error ... >`, a good one with nothing
 
 
-class SocketcandCyclicTask(can.broadcastmanager.CyclicSendTaskABC):
-    """One frame sent every `period` by a socketcand server's broadcast manager."""
+class SocketcandCyclicTask(can.broadcastmanager.ModifiableCyclicTaskABC):
+    """One frame sent every `period` by a socketcand server's broadcast manager; `modify_data`
+    changes it from the next frame on without moving the server's timer (`< update ... >`)."""
 
     start_time: float | None = None        # the server's first frame, unknown to the client
 
@@ -40,9 +41,7 @@ class SocketcandCyclicTask(can.broadcastmanager.CyclicSendTaskABC):
             self._expect("< hi >")
             self._command(f"< open {channel} >")
             self._expect("< ok >")
-            data = " ".join(f"{b:02X}" for b in msg.data)
-            self._command(f"< add {usec // 1_000_000} {usec % 1_000_000} {msg.arbitration_id:03X} {msg.dlc} {data} >"
-                          .replace("  ", " "))
+            self._command(f"< add {usec // 1_000_000} {usec % 1_000_000} {_frame(msg)} >")
             self._no_error()
         except BaseException:
             self.sock.close()
@@ -74,6 +73,11 @@ class SocketcandCyclicTask(can.broadcastmanager.CyclicSendTaskABC):
         if got is not None and got.startswith("< error"):
             raise can.CanOperationError(f"{self.where}: the server refused the cyclic job: {got}")
 
+    def modify_data(self, messages: can.Message | list[can.Message]) -> None:
+        super().modify_data(messages)
+        self._command(f"< update {_frame(self.messages[0])} >")
+        self._no_error()
+
     def stop(self) -> None:
         """Delete the job (closing the session would too: socketcand removes a session's jobs)."""
         try:
@@ -82,6 +86,11 @@ class SocketcandCyclicTask(can.broadcastmanager.CyclicSendTaskABC):
             pass
         finally:
             self.sock.close()
+
+
+def _frame(msg: can.Message) -> str:
+    """`ID DLC b0 b1 ...` of a BCM command."""
+    return " ".join([f"{msg.arbitration_id:03X}", str(msg.dlc), *(f"{b:02X}" for b in msg.data)])
 
 
 def socketcand_cyclic(options: dict, channel: str):

@@ -20,33 +20,15 @@ import time
 from typing import Any, cast
 
 import can
-from can.broadcastmanager import CyclicSendTaskABC
 
 from cdr_rt.config import load_run
 
 from . import world
+from .periodic import ProcessPeriodicTask, SimPeriodicTask
 from .proc import SimProcess
 
 # A blocking recv(None) on a lockstep robot waits at most this long in simulated time.
 LOCKSTEP_FOREVER = 10.0
-
-
-class SimCyclicTask(CyclicSendTaskABC):
-    """python-can's cyclic task interface over the world's native periodic frames."""
-
-    def __init__(self, bus: SimBus, msgs, period: float, duration: float | None):
-        super().__init__(msgs, period)
-        self._bus, self._duration = bus, duration
-        robot = cast(world.SimRobot, bus.robot)       # a SimProcess sends its own (_send_periodic_internal)
-        self.frames = robot.send_periodic(bus.channel, list(self.messages), period, bus, duration)
-
-    @property
-    def start_time(self) -> float:
-        """The first frame's instant on the host's clock (time.monotonic, or lockstep time)."""
-        return cast(world.SimRobot, self._bus.robot).host_time(self.frames.start_time)
-
-    def stop(self) -> None:
-        self.frames.stop()
 
 
 class SimBus(can.BusABC):
@@ -173,13 +155,14 @@ class SimBus(can.BusABC):
 
     def _send_periodic_internal(self, msgs, period: float, duration: float | None = None, autostart: bool = True,
                                 modifier_callback=None):
-        msgs = [msgs] if isinstance(msgs, can.Message) else list(msgs)
-        if modifier_callback is not None or not autostart or duration is not None:
-            # frames the caller edits, or a task it starts later: python-can's thread
-            return super()._send_periodic_internal(msgs, period, duration, autostart, modifier_callback)
-        if isinstance(self.robot, SimProcess):     # the robot's own process sends them on its clock
-            return self.robot.send_periodic(self.channel, msgs, period, self)
-        return SimCyclicTask(self, msgs, period, duration)
+        """python-can's cyclic task contract (sim_bus.periodic) on the simulated robot's clock."""
+        if isinstance(self.robot, SimProcess):
+            if modifier_callback is not None or not autostart or duration is not None:
+                # frames edited at each instant, or a task started later: python-can's thread (the
+                # robot's process sees the frames only when its task starts)
+                return super()._send_periodic_internal(msgs, period, duration, autostart, modifier_callback)
+            return ProcessPeriodicTask(self, msgs, period)
+        return SimPeriodicTask(self, msgs, period, duration, autostart, modifier_callback)
 
     @property
     def simulator(self) -> Any:

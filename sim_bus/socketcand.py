@@ -5,9 +5,12 @@ Protocol (linux-can/socketcand): `< hi >` on accept; `< open CHAN >` answered `<
 session in BCM mode; `< rawmode >` (answered `< ok >`, each reply in its own segment) switches it to
 raw mode, where the server emits every frame on the bus as `< frame ID SECS.USECS HEXDATA >`.
 Both modes take `< send ID DLC b0 b1 ... >`. BCM mode also takes the broadcast manager's cyclic
-jobs, `< add SECS USECS ID DLC b0 ... >` and `< delete ID >`: a job runs on the simulated robot's
-own clock (`SimRobot.send_periodic`), as socketcand's runs in the server host's kernel, so a
-client's scheduling never moves its frames; it is removed when its session closes.
+jobs, `< add SECS USECS ID DLC b0 ... >`, `< update ID DLC b0 ... >` and `< delete ID >`: a job
+runs on the simulated robot's own clock (`SimRobot.send_periodic`), as socketcand's runs in the
+server host's kernel, so a client's scheduling never moves its frames; `update` changes its data
+from the next frame on without moving its timer (socketcand's TX_SETUP without SETTIMER), an
+`add` for an id with a job replaces it and starts its timer again; a job is removed when its
+session closes.
 
 A client that stops reading (a frozen daemon: SIGSTOP) never stalls the simulated robot: the
 world's thread writes a frame with one non-blocking send; what the socket cannot take waits in a
@@ -62,6 +65,7 @@ class _Client:
         self._wake = threading.Event()
         self.dropped = 0                       # frames lost to a client that stopped reading
         self.raw = False                       # raw mode (every frame pushed) or BCM mode (the default)
+        self._holding = False                  # raw mode's frames wait until its `< ok >` has gone
         self.jobs: dict[int, object] = {}      # BCM mode: cyclic jobs by CAN id (their tasks' stop())
 
     def _send(self, data: bytes) -> None:
@@ -73,7 +77,7 @@ class _Client:
             return
         data = format_frame(msg)
         with self._wlock:
-            if self._backlog or self._flushing:     # keep the order: behind what already waits
+            if self._backlog or self._flushing or self._holding:     # keep the order: behind what waits
                 self._queue(data)
                 return
             try:
@@ -102,7 +106,7 @@ class _Client:
             self._wake.clear()
             while self.open:
                 with self._wlock:
-                    if not self._backlog:
+                    if not self._backlog or self._holding:
                         self._flushing = False
                         break
                     chunk = b"".join(self._backlog)
@@ -156,17 +160,25 @@ class _Client:
             self.channel = word[1]
             self._send(b"< ok >")
         elif word[0] == "rawmode":
-            time.sleep(0.01)               # its own segment: python-can reads the reply alone
-            self._send(b"< ok >")
-            time.sleep(0.01)
+            # every frame on the bus from this command on is the client's, held back until the reply
+            # has left in a segment of its own (python-can reads the reply alone, then the frames)
+            with self._wlock:
+                self._holding = True
             self.raw = True
             robot.attach(self.channel, self)
+            time.sleep(0.01)
+            self._send(b"< ok >")
+            time.sleep(0.01)
+            with self._wlock:
+                self._holding = False
+                if self._backlog:
+                    self._wake.set()
         elif word[0] == "send" and self.channel:
             try:
                 robot.deliver(self.channel, parse_send(line), self)
             except ValueError as exc:
                 log.warning("socketcand client %s: %s", self.addr, exc)
-        elif word[0] in ("add", "delete") and self.channel and not self.raw:
+        elif word[0] in ("add", "update", "delete") and self.channel and not self.raw:
             try:
                 self._job(word, robot)
             except ValueError as exc:
@@ -177,8 +189,8 @@ class _Client:
 
 
     def _job(self, word: list[str], robot) -> None:
-        """BCM mode's `< add SECS USECS ID DLC b0 ... >` (a job for that id replaces the last one)
-        and `< delete ID >`; raises ValueError naming what is wrong."""
+        """BCM mode's `< add SECS USECS ID DLC b0 ... >` (a job for that id replaces the last one),
+        `< update ID DLC b0 ... >` and `< delete ID >`; raises ValueError naming what is wrong."""
         if word[0] == "delete":
             if len(word) != 2:
                 raise ValueError(f"delete takes one CAN id: {' '.join(word)!r}")
@@ -186,6 +198,15 @@ class _Client:
             if job is None:
                 raise ValueError(f"no cyclic job for id {word[1]}")
             job.stop()                         # type: ignore[attr-defined]
+            return
+        if word[0] == "update":
+            if len(word) < 3:
+                raise ValueError(f"update takes ID DLC and the data bytes: {' '.join(word)!r}")
+            msg = parse_send("< send " + " ".join(word[1:]) + " >")
+            job = self.jobs.get(msg.arbitration_id)
+            if job is None:
+                raise ValueError(f"no cyclic job for id {word[1]} to update")
+            job.msgs = [msg]                   # type: ignore[attr-defined]  # the next frame on, same timer
             return
         if len(word) < 5:
             raise ValueError(f"add takes SECS USECS ID DLC and the data bytes: {' '.join(word)!r}")

@@ -58,15 +58,19 @@ class PeriodicFrames:
     """
 
     def __init__(self, world: SimRobot, channel: str, msgs: list[can.Message], period: float, start: float,
-                 sender: Any, duration: float | None = None):
+                 sender: Any, duration: float | None = None,
+                 source: Callable[[int], can.Message] | None = None):
         self.world, self.channel, self.period = world, channel, float(period)
-        self.msgs = [can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=m.is_extended_id,
-                                 dlc=m.dlc) for m in msgs]
+        self.msgs = [_copy(m) for m in msgs]
+        # the frame to send n-th, asked for at its instant (sim_bus.periodic: python-can's task, whose
+        # messages may be replaced or edited in place while it runs); the copies above otherwise
+        self.source = source
         self.start_time = float(start)          # world time of the first frame
         self.end_time = None if duration is None else start + duration
         self.sender = sender
         self.n = 0
         self.stopped = False
+        self.on_sent: Callable[[can.Message], None] | None = None    # each frame, stamped, as it goes out
 
     def time_of(self, n: int) -> float:
         return self.start_time + n * self.period
@@ -74,15 +78,25 @@ class PeriodicFrames:
     def fire(self, t: float) -> None:
         if self.stopped:
             return
-        msg = self.msgs[self.n % len(self.msgs)]
+        msg = self.msgs[self.n % len(self.msgs)] if self.source is None else _copy(self.source(self.n))
         self.n += 1
         self.world._bus_frame(self.channel, msg, self.sender, t)
+        if self.on_sent is not None:
+            self.on_sent(msg)
         nxt = self.time_of(self.n)
-        if self.end_time is None or nxt <= self.end_time:
+        # python-can's duration: frames while the clock is before start + duration
+        if self.end_time is None or nxt < self.end_time - 1e-9:
             self.world._at(nxt, self.fire)
+        else:
+            self.stopped = True
 
     def stop(self) -> None:
         self.stopped = True
+
+
+def _copy(m: can.Message) -> can.Message:
+    return can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=m.is_extended_id,
+                       is_remote_frame=m.is_remote_frame, dlc=m.dlc)
 
 
 class _HostFrame:
@@ -312,8 +326,12 @@ class SimRobot:
                 return
             msg = hooked
         for ep in self.endpoints[channel]:
-            if ep is not sender or ep.receive_own_messages:
+            if ep is not sender:
                 ep._push(msg)
+            elif ep.receive_own_messages:        # its own frame back, marked sent (SocketCAN's MSG_DONTROUTE)
+                echo = _copy(msg)
+                echo.timestamp, echo.channel, echo.is_rx = msg.timestamp, msg.channel, False
+                ep._push(echo)
         if self.twins_on[channel]:
             if sample:
                 self._sample_twins()
@@ -321,7 +339,8 @@ class SimRobot:
                 tw.on_frame(msg, t)
 
     def send_periodic(self, channel: str, msgs: list[can.Message], period: float, sender,
-                      duration: float | None = None, start: float | None = None) -> PeriodicFrames:
+                      duration: float | None = None, start: float | None = None,
+                      source: Callable[[int], can.Message] | None = None) -> PeriodicFrames:
         """Native periodic transmission on the world's clock; the first frame goes out at `start`
         (world time), or now.
 
@@ -338,7 +357,7 @@ class SimRobot:
                         start = task.time_of(max(0, math.ceil((start - task.start_time) / period - 1e-9)))
                         break
             start = max(start, self.t)
-            task = PeriodicFrames(self, channel, msgs, period, start, sender, duration)
+            task = PeriodicFrames(self, channel, msgs, period, start, sender, duration, source)
             self.periodic.append(task)
             self._at(start, task.fire)
         self._kick.set()
