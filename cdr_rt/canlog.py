@@ -4,9 +4,13 @@ writers (`can.Logger` picks ASC, BLF or candump-style .log by the suffix), reada
 
 The control thread only appends to a queue (BusIO taps, O(1)); a writer thread of its own
 drains it. Frame timestamps are seconds since the epoch, as python-can's convention (SocketCAN's
-kernel stamps) has them: a received frame keeps the bus's own stamp, a sent one is stamped when
-the loop handed it to the bus. In lockstep simulation, where the bus stamps world time, the
-log puts world time 0 at the moment the log was opened. Frames are written in timestamp order: a
+kernel stamps) has them: every frame is stamped at the instant it went to or came from the bus (a
+received one keeps the bus's stamp, a sent one the bus's, or BusIO's as the loop handed it over,
+before any answer to it existed), so an answer never comes before its request. The SYNC a bus's
+own periodic producer sends (cdr_sim's native `send_periodic`) is logged at its instants too;
+on SocketCAN and socketcand's broadcast manager it comes back received, like another node's. In
+lockstep simulation, where the bus stamps world time, the log puts world time 0 at the moment
+the log was opened. Frames are written in timestamp order: a
 frame read from a bus's queue a little later than it arrived (a boot-up message waiting for the
 loop) is put where its stamp says, within a reorder window of `REORDER_S`. Buses are numbered in the robot file's
 order: log channel 1 (ASC/BLF; python-can reads it back as channel 0) is the first bus.
@@ -70,6 +74,7 @@ class CanLog:
         self.errors = 0
         self.channels: list[str] = []
         self._tapped: list = []
+        self._periodic: list = []
 
     # -------------------------------------------------------------- taps (control thread)
     def tap_for(self, channel: int):
@@ -78,8 +83,17 @@ class CanLog:
         now = time.time
 
         def tap(msg: can.Message, received: bool) -> None:
-            append((now(), channel, msg, received))
+            # the stamp now: a frame object sent again later (a keepalive) gets a new one
+            append((now(), channel, msg, received, msg.timestamp))
         return tap
+
+    def periodic_tap_for(self, channel: int):
+        """A tap for the frames a periodic producer sends on the bus numbered `channel` (any thread)."""
+        tap = self.tap_for(channel)
+
+        def sent(msg: can.Message) -> None:
+            tap(msg, False)
+        return sent
 
     # -------------------------------------------------------------- life
     def open(self) -> CanLog:
@@ -96,19 +110,20 @@ class CanLog:
             tap = self.tap_for(i)
             io.taps.append(tap)
             self._tapped.append((io, tap))
+            periodic = self.periodic_tap_for(i)        # SYNC from the bus's own producer
+            io.periodic_taps.append(periodic)
+            self._periodic.append((io, periodic))
 
-    def _stamp(self, wall: float, msg: can.Message, received: bool) -> float:
+    def _stamp(self, wall: float, stamp: float) -> float:
         if self.lockstep:
-            return self._epoch0 + (msg.timestamp or 0.0)
-        if received and msg.timestamp:
-            return msg.timestamp
-        return wall
+            return self._epoch0 + (stamp or 0.0)
+        return stamp or wall     # stamped by the bus, or by BusIO.send as it went to the bus
 
     def _drain(self, everything: bool = False) -> None:
         q, held = self._q, self._held
         while q:
-            wall, ch, msg, received = q.popleft()
-            ts = self._stamp(wall, msg, received)
+            wall, ch, msg, received, stamp = q.popleft()
+            ts = self._stamp(wall, stamp)
             out = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id,
                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                               is_error_frame=msg.is_error_frame, channel=ch, dlc=msg.dlc, data=bytes(msg.data),
@@ -141,6 +156,10 @@ class CanLog:
             if tap in io.taps:
                 io.taps.remove(tap)
         self._tapped.clear()
+        for io, tap in self._periodic:
+            if tap in io.periodic_taps:
+                io.periodic_taps.remove(tap)
+        self._periodic.clear()
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -53,6 +54,9 @@ class BusIO:
         # observers of every frame in (received=True) and out: a CAN traffic log, the bus supervisor.
         # Each must be cheap (the control thread calls them): queue the frame, count, return.
         self.taps: list[Callable[[can.Message, bool], None]] = []
+        # observers of the frames the periodic producer sends (SYNC on cdr_sim's own clock), called
+        # from the producer's thread with each frame stamped at its instant: never via send()
+        self.periodic_taps: list[Callable[[can.Message], None]] = []
 
     def drain(self, now: float, limit: int = 1000) -> int:
         """Dispatch every waiting frame to its driver; never blocks."""
@@ -96,7 +100,14 @@ class BusIO:
         self.unowned += 1
 
     def send(self, msgs: Iterable[can.Message]) -> bool:
+        """Every frame is stamped (seconds since the epoch) as it is handed to the bus, before the
+        answer it may cause exists; a bus that stamps its frames itself (cdr_sim) overwrites it."""
         taps = self.taps
+        if taps:
+            msgs = list(msgs)
+            now = time.time()
+            for m in msgs:
+                m.timestamp = now
         # a bus class of ours that takes a cycle's frames at once (sim_bus.bus.SimBus.send_many); looked
         # up on the class, so a wrapper that forwards attributes (a spy, a logger) still sees each send
         many = getattr(type(self.bus), "send_many", None)
@@ -205,10 +216,17 @@ class BusIO:
                 return None
         if hasattr(self.sync_task, "on_error"):   # python-can's own thread: its failure is a bus fault
             self.sync_task.on_error = self._sync_failed
+        sent = getattr(self.sync_task, "on_sent", None)
+        if sent is not None:                      # sim_bus.periodic: each SYNC as it goes on the bus
+            sent.append(self._periodic_sent)
         self.sync_period = period
         start = getattr(self.sync_task, "start_time", now)
         self.sync_phase_known = start is not None
         return start
+
+    def _periodic_sent(self, msg: can.Message) -> None:
+        for tap in self.periodic_taps:
+            tap(msg)
 
     @property
     def sync_in_endpoint(self) -> bool:

@@ -11,6 +11,8 @@ import pytest
 
 from cdr_rt.canlog import CanLog, asc_start
 from cdr_rt.cli import main
+from cdr_rt.config import load_run
+from cdr_rt.launch import launch
 from test_daemon import write_run
 
 from helpers import CONFIGS, ROOT
@@ -56,6 +58,50 @@ def test_frames_come_back_as_they_went_in(tmp_path, suffix, t0):
         assert {m.channel for m in got} == {0, 1}
 
 
+def causal_faults(got) -> list[str]:
+    """Every SDO answer (0x581..) after its request (0x601..) in the log's order: answers that come
+    before as many requests of their node as there are answers so far."""
+    asked: dict[int, int] = {}
+    answered: dict[int, int] = {}
+    bad = []
+    for m in got:
+        if 0x601 <= m.arbitration_id <= 0x67F and not m.is_rx:
+            asked[m.arbitration_id - 0x600] = asked.get(m.arbitration_id - 0x600, 0) + 1
+        elif 0x581 <= m.arbitration_id <= 0x5FF and m.is_rx:
+            n = m.arbitration_id - 0x580
+            answered[n] = answered.get(n, 0) + 1
+            if answered[n] > asked.get(n, 0):
+                bad.append(f"{m.timestamp:.6f} 0x{m.arbitration_id:03X} {bytes(m.data).hex()}")
+    return bad
+
+
+def test_a_run_is_logged_in_causal_order_with_its_sync(tmp_path):
+    """Lockstep: the bring-up's SDO answers come after their requests, and the SYNC the bus's own
+    periodic producer sends is in the log, one per period, at its instants."""
+    L = launch(load_run(CONFIGS / "runs" / "default.yaml", {"loop.clock": "lockstep", "case.duration": 0.3}))
+    log = CanLog(tmp_path / "run.blf", lockstep=True).open()
+    loop, sim = L.loop, L.sims[0]
+    try:
+        log.attach(loop.buses)
+        loop.start()
+        loop.begin()
+        for _ in range(300):
+            loop.cycle()
+        heard = [tw.syncs for tw in sim.twins]
+    finally:
+        loop.stop()
+        log.close()
+        L.close()
+    got = read_back(tmp_path / "run.blf")
+    ts = [m.timestamp for m in got]
+    assert ts == sorted(ts)
+    replies = [m for m in got if 0x581 <= m.arbitration_id <= 0x5FF]
+    assert len(replies) > 10 and causal_faults(got) == []
+    syncs = [m.timestamp for m in got if m.arbitration_id == 0x080 and not m.is_rx]
+    assert len(syncs) >= 300 and heard == [len(syncs)] * 2        # every SYNC the drives heard, no other
+    assert max(abs(b - a - loop.T) for a, b in zip(syncs, syncs[1:])) < 1e-6
+
+
 def test_asc_start_is_what_the_header_can_say():
     assert asc_start(100.5337) == pytest.approx(100.533)
     assert asc_start(100.0337) == pytest.approx(99.999)    # ".33" would read back as 330 ms
@@ -84,6 +130,9 @@ def test_the_daemon_logs_every_frame_in_epoch_seconds(tmp_path):
     ids = {(m.arbitration_id, m.is_rx) for m in got}
     assert (0x000, False) in ids and (0x581, True) in ids        # bring-up: NMT out, SDO replies in
     assert (0x181, True) in ids and (0x182, True) in ids          # TPDO1 of both drives
+    assert causal_faults(got) == []                               # every answer after its request
+    syncs = sum(1 for m in got if m.arbitration_id == 0x080 and not m.is_rx)
+    assert syncs > 500                                            # the producer's SYNC, ~1 per ms running
     commands = sum(1 for m in got if m.arbitration_id == 0x201 and not m.is_rx)
     summary = __import__("json").loads((tmp_path / "s.json").read_text())
     # RPDO1: one per cycle commanded (a stall of this machine may trip a watchdog: then up to the fault)
