@@ -314,6 +314,9 @@ class Cia402Driver(Driver):
 
     def configure(self, link: Link) -> None:
         n = self.node_id
+        # what the drive said before (a reset after a bus-off: OPERATION ENABLED, OPERATIONAL) is
+        # not its state now: every wait below is on a frame it sends from here on
+        self.statusword, self.state, self.nmt_state = 0, states.UNKNOWN, "UNKNOWN"
         link.send([nmt_message(NMT_PREOP, n)])
         link.wait(lambda: self.nmt_state in ("PRE-OPERATIONAL", "OPERATIONAL"), f"{self.joint}: NMT pre-operational")
         rated = self.sdo(link, 0x6076, 0)
