@@ -142,6 +142,10 @@ SCENARIOS = (
     Scenario("babbling node at the full bus rate", "babble", SAFE_DRIVE, {"load": 1.0, "data": bytes(8)},
              overrides=MIT_TIMEOUT, params_by={"mit": {"frame_id": 0x000}},
              causes=(STALE_FEEDBACK, BUS_OVERLOAD), duration=1.0, start=0.5),
+    # ... that stops after 0.3 s: no motion until the explicit reset at 1.2 s, which resumes
+    Scenario("babbling node stops, reset", "babble", SAFE_DRIVE, {"load": 1.0, "data": bytes(8), "duration": 0.3},
+             overrides=MIT_TIMEOUT, params_by={"mit": {"frame_id": 0x000}},
+             causes=(STALE_FEEDBACK, BUS_OVERLOAD), duration=1.8, start=0.5, reset_at=1.2),
     Scenario("babbling node at 35 % of the bus", "babble", SAFE, {"load": 0.35, "data": bytes(8)},
              params_by={"mit": {"frame_id": 0x000}}, causes=(BUS_OVERLOAD,), duration=1.0, start=0.5),
     # ---- a second master
@@ -478,15 +482,14 @@ def _drives_safe(sc: Scenario, r: dict) -> tuple[bool, str]:
     if r["reenabled_before_reset"]:
         why += "; a drive produced torque again before the reset"
     if sc.reset_at is not None:
-        # what must hold: nothing moves before the explicit reset; the reset then resumes, or refuses
-        # with its reason (docs/reliability.md: the first reset after a bus-off meets the drivers' view of
-        # the drives from before it)
+        # what must hold: nothing moves before the explicit reset, and the bus being back by then,
+        # the reset brings every drive back and the loop runs on without a fault
         if r.get("running_after_reset") and r.get("fault_after_reset") is None:
             why += "; no motion until the reset, which resumes"
         else:
             why += f"; no motion until the reset, which did not resume: {r.get('reset')}" + (
                 f" / {r['fault_after_reset']}" if r.get("fault_after_reset") else "")
-            ok = ok and "reset" in r
+            ok = False
     return ok, why
 
 
@@ -876,17 +879,23 @@ def main(json_path: str | None = None, only: list[str] | None = None) -> int:
                 detail)
             rows.append({"scenario": sc.name, "kind": sc.kind, "protocol": p, "expected": sc.expect(p),
                          "observed": observed, "pass": ok, "detail": detail, **r})
-    if not only or "bus_vanish" in only:
-        r = run_bus_vanish("cia402")
-        ok = (r["fault"] in ("bus_error", "stale_feedback") and r["safe_cycle"] is not None
-              and r["safe_cycle"] - r["fault_cycle"] <= 2 and r["still_faulted_after_return"]
-              and r["running_after_reset"])
+    for p in RUNS if not only or "bus_vanish" in only else ():
+        try:
+            r = run_bus_vanish(p)
+        except (RuntimeError, TimeoutError, OSError) as exc:
+            r = {"fault": None, "error": f"{type(exc).__name__}: {exc}"}
+        resumed = bool(r.get("running_after_reset")) and r.get("fault_after_reset") is None
+        ok = (r["fault"] in ("bus_error", "stale_feedback") and r.get("safe_cycle") is not None
+              and r["safe_cycle"] - r["fault_cycle"] <= 2 and bool(r.get("still_faulted_after_return")) and resumed)
         failed += not ok
-        row("bus vanishes and comes back (real time)", "cia402", SAFE, f"safe state ({r['fault']})",
-            str(r["safe_cycle"] - r["fault_cycle"]) if r["fault"] else "-", "-", "-", ok,
-            "no motion on return; reset reconnects")
-        rows.append({"scenario": "bus vanishes and comes back", "kind": "bus_vanish", "protocol": "cia402",
-                     "expected": SAFE, "pass": ok, **r})
+        detail = ("no motion on return; the reset reconnects and resumes" if resumed else
+                  f"no motion on return; the reset did not resume: {r.get('error') or r.get('reset')}"
+                  + (f" / {r['fault_after_reset']}" if r.get("fault_after_reset") else ""))
+        row("bus vanishes and comes back (real time)", p, SAFE, f"safe state ({r['fault']})",
+            str(r["safe_cycle"] - r["fault_cycle"]) if r.get("safe_cycle") is not None else "-", "-", "-", ok,
+            detail)
+        rows.append({"scenario": "bus vanishes and comes back", "kind": "bus_vanish", "protocol": p,
+                     "expected": SAFE, "pass": ok, "detail": detail, **r})
     if not only or "host_death" in only:
         for p in RUNS:
             try:

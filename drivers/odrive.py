@@ -269,7 +269,10 @@ class OdriveDriver(Driver):
 
     # ---------------------------------------------------------------- lifecycle
     def configure(self, link: Link) -> None:
-        link.wait(lambda: self.heartbeats > 0, f"{self.joint}: ODrive node {self.node_id} heartbeat")
+        # a heartbeat sent from now on: one from before (a reset after a bus-off) says nothing of the
+        # drive now, and its stamp would trip the heartbeat watchdog as soon as the drive is enabled
+        seen = self.heartbeats
+        link.wait(lambda: self.heartbeats > seen, f"{self.joint}: ODrive node {self.node_id} heartbeat")
         if self.endpoints:
             self._set_watchdog(link)
         had = self.axis_error
