@@ -267,6 +267,11 @@ class Monitor:
     def check(self, rec) -> list[tuple[str, Any, str, dict]]:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def reset(self) -> None:
+        """The loop (re)starts its schedule (ControlLoop.begin: the first start, a reset after a
+        fault): windows and comparisons start afresh. The cycle counter goes on across a reset,
+        so a monitor cannot tell a restart from it."""
+
     def status(self) -> dict:  # pragma: no cover - interface
         return {}
 
@@ -316,7 +321,7 @@ class LoopRate(Monitor):
         if self.ran % SAMPLE_EVERY:
             return []
         t = rec.t
-        if t - self.last_t > self.win.window:       # a start, a reset (the loop did not check meanwhile)
+        if t - self.last_t > self.win.window:       # the loop did not check meanwhile (faulted)
             self.win.reset()
         self.last_t = t
         got = self.win.add(t, (self.ran,))
@@ -332,6 +337,9 @@ class LoopRate(Monitor):
                  f"CPU?), and the law is not run at the period it is tuned for",
                  {"fraction": fraction, "span_s": span})]
 
+    def reset(self) -> None:
+        self.win.reset()
+
     def status(self) -> dict:
         return {"min_fraction": self.min_fraction, "worst_fraction": self.worst}
 
@@ -345,14 +353,13 @@ class BusErrors(Monitor):
         self.windows = [_Window(cfg.error_window_s, period, 1) for _ in self.taps]
         self.rate = [0.0] * len(self.taps)
         self._seen = [-1] * len(self.taps)      # the error-frame count at the last sample
-        self._k = -1
+
+    def reset(self) -> None:
+        for w in self.windows:
+            w.reset()
+        self._seen = [-1] * len(self.taps)
 
     def check(self, rec):
-        if rec.k < self._k:                  # a reset restarted the loop: a fresh window
-            for w in self.windows:
-                w.reset()
-            self._seen = [-1] * len(self.taps)
-        self._k = rec.k
         out = []
         periodic = rec.k % SAMPLE_EVERY == 0
         for i, tap in enumerate(self.taps):
@@ -398,7 +405,6 @@ class BusLoad(Monitor):
         self.windows = [_Window(cfg.load_window_s, period, 3) for _ in self.taps]
         self.now = [(0.0, 0.0, 0.0)] * len(self.taps)      # frames/s, bits/s, load
         self.peak = [0.0] * len(self.taps)
-        self._k = -1
         self._next = 0                       # the cycle of the next sample
 
     def limit(self, tap: BusTap) -> float:
@@ -415,12 +421,12 @@ class BusLoad(Monitor):
         src = io.sync_source
         return _BITS[1 if src is not None and src.overflow else 0] / io.sync_period
 
+    def reset(self) -> None:
+        for w in self.windows:
+            w.reset()
+        self._next = 0
+
     def check(self, rec):
-        if rec.k < self._k:
-            for w in self.windows:
-                w.reset()
-            self._next = 0
-        self._k = rec.k
         # a load over a window of load_window_s (100 ms), judged every SAMPLE_EVERY cycles: a babbling
         # node is caught as soon, give or take those cycles, at a tenth of the cost per cycle
         if rec.k < self._next:
@@ -482,13 +488,12 @@ class SecondMaster(Monitor):
         self.taps = list(taps)
         self.cfg = cfg
         self._base: list[tuple[float, dict[int, int], dict[int, int]] | None] = [None] * len(self.taps)
-        self._k = -1
         self.detected: str | None = None
 
+    def reset(self) -> None:
+        self._base = [None] * len(self.taps)
+
     def check(self, rec):
-        if rec.k < self._k:
-            self._base = [None] * len(self.taps)
-        self._k = rec.k
         for i, tap in enumerate(self.taps):
             if tap.foreign:
                 self.detected = f"bus {tap.name}: {tap.foreign} frame(s) with our ids from another node, last " \
@@ -550,7 +555,6 @@ class DriveNumbers(Monitor):
         self.streak = [0] * n
         self.tq_worst = [0.0] * n                # largest torque disagreement seen [N m]
         self._tau_prev = [0.0] * n               # the torque sent two cycles ago
-        self._k = -1
 
     def _reset(self) -> None:
         for h in self._hist:
@@ -561,10 +565,10 @@ class DriveNumbers(Monitor):
         self.streak = [0] * n
         self._tau_prev = [0.0] * n
 
+    def reset(self) -> None:
+        self._reset()
+
     def check(self, rec):
-        if rec.k < self._k:
-            self._reset()
-        self._k = rec.k
         out = []
         if self.pv_window is not None:
             out = self._position_velocity(rec)

@@ -101,6 +101,52 @@ def test_error_rate_over_the_window_latches_a_slower_rate_does_not():
             assert got[3]["error_frames"] == 11 and "protocol stuff" in got[2]
 
 
+@pytest.mark.parametrize("reset", [True, False])
+def test_a_reset_starts_the_error_window_afresh_though_the_cycle_count_goes_on(reset):
+    """The loop's cycle counter goes on across a reset-fault: the window restarts only because the
+    loop says so (Monitor.reset from ControlLoop.begin)."""
+    cfg = SupervisionConfig(error_frames_max=10, error_window_s=0.1)
+    io = bus_io()
+    tap = S.BusTap(io, 1_000_000)
+    io.taps.append(tap)
+    mon = S.BusErrors([tap], cfg, T)
+    stuff = err(S.CAN_ERR_PROT | S.CAN_ERR_BUSERROR, bytes([0, 0, S.CAN_ERR_PROT_STUFF]))
+    k = 0
+    for _ in range(8):                         # 8 error frames before the fault: within the limit
+        io.dispatch(stuff, k * T)
+        assert mon.check(record(k=k, woke=k * T)) == []
+        k += 1
+    if reset:
+        mon.reset()
+    out = []
+    for _ in range(4):                         # 4 more just after the reset, within the same 100 ms
+        io.dispatch(stuff, k * T)
+        out += mon.check(record(k=k, woke=k * T))
+        k += 1
+    assert bool(out) is not reset              # 12 in one window only if the old frames still count
+
+
+def test_begin_resets_every_monitor(launched):
+    loop = launched(**{"case.duration": 0.2}).loop
+    calls = []
+
+    class Spy(S.Monitor):
+        def check(self, rec):
+            return []
+
+        def reset(self):
+            calls.append(loop.k)
+    loop.monitors.append(Spy())
+    loop.start()
+    loop.begin()
+    for _ in range(20):
+        loop.cycle()
+    loop.safety.trip(S.BUS_OFF, None, "test", loop.k, loop.k * loop.T)
+    loop.cycle()
+    loop.reset_fault()
+    assert len(calls) == 2 and calls[1] > calls[0] == 0      # at the start and at the reset, k going on
+
+
 def test_error_passive_is_reported_and_latches_only_when_configured():
     frame = err(S.CAN_ERR_CRTL | S.CAN_ERR_CNT, bytes([0, S.CAN_ERR_CRTL_TX_PASSIVE, 0, 0, 0, 0, 136, 4]))
     for fault in (False, True):
