@@ -180,6 +180,7 @@ class OdriveDriver(Driver):
         self.axis_error = 0
         self.axis_state = -1
         self.heartbeats = 0
+        self.configured = False        # configure ran before: a reset's reconfigure
         self.last_heartbeat = -math.inf
         self.hb_timeout = 5.0 * o.heartbeat_ms / 1000.0
         self.version: tuple[tuple[int, int, int], tuple[int, int, int]] | None = None
@@ -269,9 +270,11 @@ class OdriveDriver(Driver):
 
     # ---------------------------------------------------------------- lifecycle
     def configure(self, link: Link) -> None:
-        # a heartbeat sent from now on: one from before (a reset after a bus-off) says nothing of the
-        # drive now, and its stamp would trip the heartbeat watchdog as soon as the drive is enabled
-        seen = self.heartbeats
+        # on a reconfigure (a reset after a bus-off), a heartbeat sent from now on: one from before
+        # says nothing of the drive now, and its stamp would trip the heartbeat watchdog as soon as
+        # the drive is enabled (the first configure takes any since the bus was opened)
+        seen = self.heartbeats if self.configured else 0
+        self.configured = True
         link.wait(lambda: self.heartbeats > seen, f"{self.joint}: ODrive node {self.node_id} heartbeat")
         if self.endpoints:
             self._set_watchdog(link)
