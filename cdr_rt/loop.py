@@ -320,7 +320,9 @@ class ControlLoop:
         k = rec.k if self._begun else 0
         self._begun = True
         for monitor in self.monitors:     # k goes on across a reset: the monitors are told it restarts
-            monitor.reset()
+            reset = getattr(monitor, "reset", None)
+            if reset is not None:
+                reset()
         self.pacer.anchor(now, start, k)
         rec.k, rec.t = k, k * self.T
         self.t_begin = rec.t

@@ -14,6 +14,7 @@ anchors its schedule on the drives' feedback instead (ControlLoop._feedback_phas
 from __future__ import annotations
 
 import socket
+from collections.abc import Sequence
 
 import can
 
@@ -73,7 +74,7 @@ class SocketcandCyclicTask(can.broadcastmanager.ModifiableCyclicTaskABC):
         if got is not None and got.startswith("< error"):
             raise can.CanOperationError(f"{self.where}: the server refused the cyclic job: {got}")
 
-    def modify_data(self, messages: can.Message | list[can.Message]) -> None:
+    def modify_data(self, messages: can.Message | Sequence[can.Message]) -> None:
         super().modify_data(messages)
         self._command(f"< update {_frame(self.messages[0])} >")
         self._no_error()

@@ -19,7 +19,7 @@ phase is lost, as canopen's own fallback does), and an in-place edit is not seen
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import can
 from can.broadcastmanager import (
@@ -30,7 +30,7 @@ from can.broadcastmanager import (
 
 if TYPE_CHECKING:
     from .bus import SimBus
-    from .world import PeriodicFrames
+    from .world import PeriodicFrames, SimRobot
 
 Messages = can.Message | Sequence[can.Message]
 
@@ -62,7 +62,11 @@ class SimPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTaskABC,
         """The first frame's instant on the host's clock (time.monotonic, or lockstep time)."""
         if self._frames is None:
             return None
-        return self.bus.robot.host_time(self._frames.start_time)
+        return self._robot.host_time(self._frames.start_time)
+
+    @property
+    def _robot(self) -> SimRobot:
+        return cast("SimRobot", self.bus.robot)      # in this process (a SimProcess: ProcessPeriodicTask)
 
     def _next(self, n: int) -> can.Message:
         msg = self.messages[n % len(self.messages)]     # the caller's own object: edits in place are sent
@@ -78,7 +82,7 @@ class SimPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTaskABC,
         """Start, or restart a stopped task: its first frame now, the rest every period after it."""
         if not self.stopped:
             return
-        robot = self.bus.robot
+        robot = self._robot
         frames = robot.send_periodic(self.bus.channel, list(self.messages), self.period, self.bus,
                                      self.duration, source=self._next)
         frames.on_sent = self._sent
