@@ -209,16 +209,22 @@ class BusIO:
                             "periodic transmit runs it instead", self.name, type(exc).__name__, exc)
         if self.sync_task is None:
             try:
-                self.sync_task = self.bus.send_periodic(frames, period)
+                # started once its hooks are in place: python-can's thread that fails at its first
+                # frames would otherwise die before it has an on_error to call
+                task = self.bus.send_periodic(frames, period, autostart=False)
+                if hasattr(task, "on_error"):     # python-can's own thread: its failure is a bus fault
+                    task.on_error = self._sync_failed
+                sent = getattr(task, "on_sent", None)
+                if sent is not None:              # sim_bus.periodic: each SYNC as it goes on the bus
+                    sent.append(self._periodic_sent)
+                if isinstance(task, can.broadcastmanager.RestartableCyclicTaskABC):
+                    task.start()                  # (a task without start() ran from its creation)
+                self.sync_task = task
             except (can.CanError, OSError, NotImplementedError) as exc:
                 self.sync_task = None
                 self.last_error = f"SYNC producer: {type(exc).__name__}: {exc}"
                 return None
-        if hasattr(self.sync_task, "on_error"):   # python-can's own thread: its failure is a bus fault
-            self.sync_task.on_error = self._sync_failed
-        sent = getattr(self.sync_task, "on_sent", None)
-        if sent is not None:                      # sim_bus.periodic: each SYNC as it goes on the bus
-            sent.append(self._periodic_sent)
+
         self.sync_period = period
         start = getattr(self.sync_task, "start_time", now)
         self.sync_phase_known = start is not None

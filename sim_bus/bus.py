@@ -158,11 +158,11 @@ class SimBus(can.BusABC):
                                 modifier_callback=None):
         """python-can's cyclic task contract (sim_bus.periodic) on the simulated robot's clock."""
         if isinstance(self.robot, SimProcess):
-            if modifier_callback is not None or not autostart or duration is not None:
-                # frames edited at each instant, or a task started later: python-can's thread (the
+            if modifier_callback is not None or duration is not None:
+                # frames edited at each instant, or a limited duration: python-can's thread (the
                 # robot's process sees the frames only when its task starts)
                 return super()._send_periodic_internal(msgs, period, duration, autostart, modifier_callback)
-            return ProcessPeriodicTask(self, msgs, period)
+            return ProcessPeriodicTask(self, msgs, period, autostart)
         return SimPeriodicTask(self, msgs, period, duration, autostart, modifier_callback)
 
     @property

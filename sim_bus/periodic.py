@@ -98,11 +98,12 @@ class ProcessPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTask
     """The same contract for a robot in its own process (sim_bus.proc.SimProcess): the child sends
     the frames on its clock; a change of frames is a restart (see the module's docstring)."""
 
-    def __init__(self, bus: SimBus, messages: Messages, period: float):
+    def __init__(self, bus: SimBus, messages: Messages, period: float, autostart: bool = True):
         super().__init__(messages, period, None)
         self.bus = bus
         self._task: Any = None
-        self.start()
+        if autostart:
+            self.start()
 
     @property
     def stopped(self) -> bool:

@@ -5,6 +5,7 @@ while the loop believes SYNC still runs (seen when a socketcand server went away
 import threading
 
 import can
+import pytest
 
 from drivers.bus_io import BusIO
 
@@ -37,8 +38,9 @@ class FailingBus(can.BusABC):
         return None, False
 
 
-def test_a_sync_thread_that_cannot_send_breaks_the_bus_and_stops():
-    bus = FailingBus(ok=3)
+@pytest.mark.parametrize("ok", [3, 0])      # 0: it fails at its very first frame, as it starts
+def test_a_sync_thread_that_cannot_send_breaks_the_bus_and_stops(ok):
+    bus = FailingBus(ok=ok)
     io = BusIO("failing", bus, [SyncDrive()])
     errors = []
     old_hook = threading.excepthook
@@ -56,4 +58,4 @@ def test_a_sync_thread_that_cannot_send_breaks_the_bus_and_stops():
     assert io.broken
     assert "SYNC producer: BrokenPipeError" in io.last_error
     assert errors == []
-    assert bus.sent == 3
+    assert bus.sent == ok
