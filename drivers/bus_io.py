@@ -224,7 +224,6 @@ class BusIO:
                 self.sync_task = None
                 self.last_error = f"SYNC producer: {type(exc).__name__}: {exc}"
                 return None
-
         self.sync_period = period
         start = getattr(self.sync_task, "start_time", now)
         self.sync_phase_known = start is not None
