@@ -8,8 +8,9 @@ Registered under the `can.interface` entry point group, so the service opens har
 simulation the same way. `send_periodic` is native: the frames go out on the simulated robot's
 clock at exact instants, whatever the calling thread does (as SocketCAN's broadcast manager
 does in the kernel), with python-can's whole cyclic task contract (sim_bus.periodic:
-modify_data, stop and start, duration, a message edited in place, a modifier callback). On a lockstep robot a blocking `recv(timeout)` waits in simulated time:
-the world runs until a frame arrives or the timeout passes, as it would on the wall clock.
+modify_data, stop and start, duration, a message edited in place, a modifier callback). On a
+lockstep robot a blocking `recv(timeout)` waits in simulated time: the world runs until a frame
+arrives or the timeout passes, as it would on the wall clock.
 """
 
 from __future__ import annotations
