@@ -533,9 +533,6 @@ class Daemon:
         st["controller_purpose"] = self.loop.controller_cfg.purpose
         if self.gains_set_live:
             st["gains_set_live"] = list(self.gains_set_live)
-        for b in (st.get("buses") or {}).values():   # frames on the bus that no driver of this robot owns
-            if isinstance(b, dict) and "unowned" in b:
-                b["foreign"] = b.pop("unowned")
         st["tracking"] = self.loop.tracking()
         st["ok"] = True
         st["snapshot_age_limit_s"] = 0.1

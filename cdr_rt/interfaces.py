@@ -55,6 +55,10 @@ class Monitor(Protocol):
 
     def status(self) -> dict: ...
 
+    def reset(self) -> None:
+        """At a start and at every reset: the cycle counter goes on across them, so a monitor
+        with a window over past cycles is told to start it afresh."""
+
 
 class TelemetrySink(Protocol):
     """A consumer of the telemetry drain thread (the recording, the live view)."""

@@ -320,9 +320,7 @@ class ControlLoop:
         k = rec.k if self._begun else 0
         self._begun = True
         for monitor in self.monitors:     # k goes on across a reset: the monitors are told it restarts
-            reset = getattr(monitor, "reset", None)
-            if reset is not None:
-                reset()
+            monitor.reset()
         self.pacer.anchor(now, start, k)
         rec.k, rec.t = k, k * self.T
         self.t_begin = rec.t
@@ -704,11 +702,11 @@ class ControlLoop:
                         internals.get(n_name, nan) if n_name else nan), out=row[2:2 + 9 * n])
         b = 2 + 9 * n
         row[0], row[1] = rec.t, rec.k
-        unowned = 0
+        foreign = 0
         for io in self.ios:
-            unowned += io.unowned
+            foreign += io.foreign
         row[b:b + 8] = (rec.wake_delay, rec.read_s, rec.compute_s, rec.write_s, rec.cycle_s,
-                        0.0 if self.safety.fault is None else 1.0, float(self.safety.clamped_total), float(unowned))
+                        0.0 if self.safety.fault is None else 1.0, float(self.safety.clamped_total), float(foreign))
         self.ring.commit()
 
     # ------------------------------------------------------------------ running
@@ -765,7 +763,7 @@ class ControlLoop:
                       "sync": self.schedule},
              "safety": self.safety.counters(), "swaps": self.swaps, "reference": self.reference_status(),
              "monitors": {type(m).__name__: m.status() for m in self.monitors},
-             "buses": {name: {"received": io.received, "unowned": io.unowned, "rejected": io.rejected,
+             "buses": {name: {"received": io.received, "foreign": io.foreign, "rejected": io.rejected,
                               "send_errors": io.send_errors, "error_frames": io.error_frames}
                        for name, io in self.buses.items()}}
         if latest is not None:

@@ -44,7 +44,7 @@ class BusIO:
         self.sync_task: can.broadcastmanager.CyclicSendTaskABC | None = None
         self.sync_period: float | None = None
         self.sync_phase_known = True  # False: the producer's first SYNC is not known on this side
-        self.unowned = 0
+        self.foreign = 0      # frames on the bus no driver of this robot owns (another master, the server's SYNC)
         self.rejected = 0
         self.received = 0
         self.send_errors = 0
@@ -97,7 +97,7 @@ class BusIO:
                     self.rejected += 1
                     self.protocol_errors.append((d, exc))
                 return
-        self.unowned += 1
+        self.foreign += 1
 
     def send(self, msgs: Iterable[can.Message]) -> bool:
         """Every frame is stamped (seconds since the epoch) as it is handed to the bus, before the

@@ -70,12 +70,12 @@ def test_mutated_configs_give_clear_errors_never_tracebacks(tmp_path, capsys, ca
 @given(st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(max_size=8)), min_size=1, max_size=30))
 def test_random_frames_on_the_bus_never_crash_the_loop(launched_module, frames):
     L, bus = launched_module
-    before = L.loop.buses["sim0"].unowned + L.loop.buses["sim0"].received
+    before = L.loop.buses["sim0"].foreign + L.loop.buses["sim0"].received
     for arb, data in frames:
         bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
     L.loop.cycle()                          # must not raise, whatever the frames
     L.loop.cycle()
-    assert L.loop.buses["sim0"].received + L.loop.buses["sim0"].unowned >= before + len(frames) - 0
+    assert L.loop.buses["sim0"].received + L.loop.buses["sim0"].foreign >= before + len(frames) - 0
     if L.loop.safety.fault is not None:     # a frame that decoded badly for a drive: the safe state
         assert L.loop.state == "faulted"
         L.loop.reset_fault()

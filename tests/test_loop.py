@@ -280,14 +280,14 @@ def test_no_auto_resume_after_feedback_returns(launched):
     assert L.loop.safety.fault is None and all(t.torque_enabled for t in L.sims[0].twins)
 
 
-def test_unowned_frames_are_counted_and_ignored(launched):
+def test_foreign_frames_are_counted_and_ignored(launched):
     L = started(launched, "cia402")
     bus = can.Bus(interface="cdr_sim", channel="paper-2dof")
     try:
         for i in range(20):
             bus.send(can.Message(arbitration_id=0x123 + i, data=b"\x01\x02", is_extended_id=False))
         run_cycles(L, 5)
-        assert L.loop.buses["sim0"].unowned >= 20 and L.loop.safety.fault is None
+        assert L.loop.buses["sim0"].foreign >= 20 and L.loop.safety.fault is None
     finally:
         bus.shutdown()
 

@@ -72,7 +72,7 @@ def test_bus_off_latches_and_a_restart_clears_the_state():
     io.dispatch(err(S.CAN_ERR_BUSOFF), 0.0)
     (cause, joint, detail, values), = mon.check(record(k=1, woke=T))
     assert cause == S.BUS_OFF and "bus-off" in detail and values["bus"] == "can0"
-    assert io.error_frames == 1 and io.unowned == 0        # counted as an error frame, nobody's frame
+    assert io.error_frames == 1 and io.foreign == 0        # counted as an error frame, nobody's frame
     io.dispatch(err(S.CAN_ERR_RESTARTED), 0.0)
     assert mon.check(record(k=2, woke=2 * T)) == []
     st = mon.status()["can0"]
