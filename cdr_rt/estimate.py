@@ -23,6 +23,7 @@ import numpy as np
 
 from .estimation import EstimationConfig, make_estimator
 from .estimators import compiled as compiled_or_plain
+from .estimators.predict import LawInputs
 from .record import CycleRecord
 
 
@@ -35,6 +36,7 @@ class EstimateStage:
         self.cfg = self._lagged(cfg)
         self.gap = self.cfg.max_gap_periods * period
         self.est = make_estimator(self.cfg, period, mbar=mbar)
+        self.law = self._law_inputs()
         self.last_stamp = np.full(n, -np.inf)     # stamp of the last sample fed to the estimator
         self.extrapolated = 0                     # joint-cycles predicted instead of measured
         self.reseeded = 0                         # joint-gaps the estimator re-seeded across
@@ -65,7 +67,18 @@ class EstimateStage:
         self.cfg = self._lagged(cfg)
         self.gap = self.cfg.max_gap_periods * self.T
         self.est = make_estimator(self.cfg, self.T, mbar=mbar)
+        self.law = self._law_inputs()
         self.est.reset(rec.q.copy(), rec.qd.copy(), rec.qdd.copy())
+
+    def _law_inputs(self) -> LawInputs:
+        """The predictor over the drives' sample-to-torque delay (`estimation.predict`)."""
+        lead = self.torque_lag * self.T if self.cfg.predict else 0.0
+        return LawInputs(lead, carried=getattr(self.est, "torque_delay", 0) > 0)
+
+    def law_inputs(self, rec: CycleRecord):
+        """(q, reference) for the law: at the instant its torque acts where `estimation.predict` says so,
+        else the sample's own (rec.q, rec.ref, which the metrics and the safety stage keep)."""
+        return self.law(self.est, rec.q, rec.qd, rec.qdd, rec.ref)
 
     def update(self, rec: CycleRecord, tau_last: np.ndarray) -> None:
         finite = self._prepare(rec.q_raw, rec.stamp, rec.fresh, self.last_stamp, rec.q, rec.qd, self.T, self.gap,

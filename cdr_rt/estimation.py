@@ -74,6 +74,9 @@ class EstimationConfig:
     torque_delay: int = spec(0, (lambda v: v >= 0, "must be >= 0"),
                              doc="samples by which the position lags the torque passed with it (a delayed sensor, "
                                  "drive feedback one cycle old): a torque-driven observer delays its input by this")
+    predict: bool = spec(False, doc="feed the law the state and reference at the instant its torque acts (the "
+                                    "drives' known sample-to-torque delay), predicted from the estimate "
+                                    "(cdr_rt.estimators.predict); false = the state of the sample")
 
     def check(self, err) -> None:
         if self.method != "filters":

@@ -486,7 +486,8 @@ class ControlLoop:
             if self.inbox.pending:
                 self._apply(rec, CONTROLLER_REQUESTS)
             ctrl = self.ctrl
-            rec.tau_cmd[:] = ctrl.update(Measurement(rec.q, rec.qd, rec.qdd, self.tau, rec.hold), rec.ref)
+            q_law, ref_law = self.estimate.law_inputs(rec)      # at the instant the torque acts
+            rec.tau_cmd[:] = ctrl.update(Measurement(q_law, rec.qd, rec.qdd, self.tau, rec.hold), ref_law)
             tau: np.ndarray | None = safety.torque_ok(ctrl, rec.tau_cmd) \
                 if fast and type(ctrl) is LeanController else None
             if tau is None:                                        # safety

@@ -22,6 +22,7 @@ from sim_bus.plant import Plant  # the study drives the simulator; the loop neve
 from .config import PlantConfig, RunConfig, load_run_data, run_to_plain
 from .controllers import REGISTRY, Measurement, make_controller
 from .estimation import make_estimator
+from .estimators.predict import LawInputs
 from .trajectory import Trajectory
 
 # Signals kept per period when recording (name -> shape per row).
@@ -86,6 +87,9 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
     est_cfg = dataclasses.replace(r0.controller.estimation,
                                   torque_delay=r0.controller.estimation.torque_delay + plant.delay + command_delay)
     diff = make_estimator(est_cfg, T, mbar=mbar if "mbar" in ctrl.p else None)
+    # the law at the instant its torque acts (estimation.predict), as the loop feeds it
+    law = LawInputs((plant.delay + command_delay) * T if est_cfg.predict else 0.0,
+                    carried=getattr(diff, "torque_delay", 0) > 0)
     gain_name = REGISTRY[r0.controller.type].adaptive_gain
 
     t = np.arange(K) * T
@@ -109,7 +113,8 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
             q_meas = view(plant.measure())
             qd, qdd = diff.update(q_meas, None, tau_last)
             ref = traj.sample(tk)
-        tau = ctrl.update(Measurement(q_meas, qd, qdd, tau_last), ref)
+        q_law, ref_law = law(diff, q_meas, qd, qdd, ref)
+        tau = ctrl.update(Measurement(q_law, qd, qdd, tau_last), ref_law)
         if not np.isfinite(tau).all():
             bad = ~np.all(np.isfinite(tau.reshape(B, n)), axis=-1)
             alive &= ~bad

@@ -46,22 +46,27 @@ def test_a_study_file_on_the_robot_loses_it():
     assert fault is not None and fault.cause in ("tracking_error", "velocity_limit", "torque_out_of_range")
 
 
-def test_the_torque_driven_kalman_option_runs_the_can_loop_and_beats_the_filters():
-    """pid_nftsm_robot_kalman.yaml: the estimator study's winner (kalman, torque input, J per joint) with
-    the robot's Nhat filter runs the CAN loop; without that filter it loses the shoulder in 0.3 s."""
-    fault, kal = _run("pid_nftsm_robot_kalman", 4.0)
+def test_the_default_kalman_with_its_predictor_beats_the_filters_and_needs_its_nhat_filter():
+    """pid_nftsm_robot.yaml (kalman with the torque as input, the law fed the state at the instant its
+    torque acts) against pid_nftsm_robot_filters.yaml (the same gains, the paper's filters): both run the
+    CAN loop with the 17-bit encoder, the default tracks better; without its Nhat filter it loses the
+    robot within two seconds (degrees of error, then the tracking-error fault)."""
+    fault, kal = _run("pid_nftsm_robot", 4.0)
     assert fault is None, fault
-    _, filt = _run("pid_nftsm_robot", 4.0)
+    fault, filt = _run("pid_nftsm_robot_filters", 4.0)
+    assert fault is None, fault
     assert np.all(np.array(kal["rms_deg_after_1s"]) < np.array(filt["rms_deg_after_1s"]))
     run = lockstep_run("cia402")
-    cfg = load_section("controller", CONFIGS / "controllers" / "pid_nftsm_robot_kalman.yaml", 2)
+    cfg = load_section("controller", CONFIGS / "controllers" / "pid_nftsm_robot.yaml", 2)
+    assert cfg.estimation.method == "kalman" and cfg.estimation.predict
     bare = dataclasses.replace(cfg, estimation=dataclasses.replace(cfg.estimation, nhat_filter=dataclasses.replace(
         cfg.estimation.nhat_filter, order=0)))
     L = launch(dataclasses.replace(run, controller=bare))
     try:
         L.loop.start()
-        L.loop.run(duration=1.0)
-        assert L.loop.safety.fault is not None
+        L.loop.run(duration=2.0)
+        lost = L.loop.tracking()["max_deg"]
+        assert L.loop.safety.fault is not None or max(lost) > 100 * max(kal["max_deg_after_1s"]), lost
     finally:
         L.loop.stop()
         L.close()

@@ -3,8 +3,11 @@
 # (measured: the unfiltered law faults within a second in real time on this machine).
 type: pid_nftsm
 gains:
-  eta1: 1.0
-  eta2: 1.0
+  # eta1, eta2 (eq 6) tuned on the CAN-loop pipeline of the shipped robots (docs/accuracy.md): the
+  # paper's 1.0 leaves ~0.01 deg of lag at the velocity reversals; 10 is a stiffer surface at no cost
+  # in the TDE margin (it sets the error dynamics, not the TDE's loop gain).
+  eta1: 10.0
+  eta2: 10.0
   rho1: 0.9
   rho2: 1.05
   delta: 0.01
@@ -24,7 +27,15 @@ gains:
   # is 77 % of the elbow's limit and lost it on emulated and real wall-clock jitter. 0.09 is 46 %,
   # at no cost in the lockstep CAN loop (RMS after 1 s 0.039/0.038 deg against 0.039/0.039).
   mbar: [0.15, 0.09]
+# The estimation a real encoder and the bus's delays need (docs/accuracy.md): a Kalman filter with the
+# applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimators/kalman.py),
+# the law fed the state and reference at the instant its torque acts (predict: CiA 402's next SYNC, MIT's
+# next command; cdr_rt/estimators/predict.py), Nhat low-passed at 150 Hz (without it the loop loses the
+# shoulder within a second). The filters of the paper's form (backward differences + low-pass):
+# pid_nftsm_robot_filters.yaml.
 estimation:
   tde_delay: 1
-  velocity_filter: {order: 2, cutoff_hz: 70.0}     # Butterworth on the velocity difference
-  nhat_filter: {order: 1, cutoff_hz: 50.0}         # first order on Nhat as a whole
+  method: kalman
+  kalman: {bandwidth_hz: 70.0, torque_input: true, inertia: [0.75, 0.4]}
+  predict: true
+  nhat_filter: {order: 1, cutoff_hz: 150.0}        # first order on Nhat as a whole

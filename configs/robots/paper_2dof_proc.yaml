@@ -44,5 +44,6 @@ plant:
     velocity_scale: 0.01
   sensor:
     location: joint
-    bits: null                # ideal, as in the paper; 17 for a realistic joint encoder
+    bits: 17                  # a 17-bit joint encoder (2^17 counts per joint turn), as on a real robot;
+                              # the ideal sensor of the paper's study: robots/paper_2dof_ideal.yaml
   substeps: 5

@@ -1,0 +1,65 @@
+"""The law's inputs at the instant its torque acts: a predictor over the loop's known delay.
+
+A torque computed from the sample taken at t_s acts from a later instant t_a = t_s + h, fixed by
+the protocol (CiA 402 in CST applies an RPDO at the next SYNC after the one that sampled the
+encoder; an MIT motor samples its state at a command's arrival and replies with it, so the
+reply the loop reads is one period old when the next command acts; an ODrive applies a torque
+on arrival, its encoder estimate a fraction of a period old). A law fed the state of t_s and
+the reference of t_s reacts h late, a phase lag inside its loop; the classical remedy is the
+Smith predictor [Smith 1957], and for a state-feedback law the state predictor over the input
+delay [Kwon & Pearson 1980; Artstein 1982]: feed the law x(t_a) predicted from x(t_s) through
+the model with the inputs known to act in between, and the reference of t_a.
+
+Here the model is TDE's own: qdd = tau / J + f with f (= -N / J, eq 4) slowly varying over h.
+A torque-driven observer (cdr_rt.estimators.base, `torque_delay`) already carries its estimate
+over the torques applied since the sample, so its `q` and `qd` are those of t_a; this module
+supplies the rest: the estimate of an observer that does not (the filters: q + h qd + h^2/2 qdd)
+and the reference at t_a from its own derivatives (exact to second order; case 1's reference
+moves at most ~0.5 rad/s, its third-derivative term over 1 ms is below 1e-9 rad).
+
+[Smith 1957] O. J. M. Smith, "Closer control of loops with dead time", Chem. Eng. Progress
+    53(5):217-219, 1957.
+[Kwon & Pearson 1980] W. H. Kwon, A. E. Pearson, "Feedback stabilization of linear systems with
+    delayed control", IEEE Trans. Autom. Control 25(2):266-269, 1980.
+[Artstein 1982] Z. Artstein, "Linear systems with delayed controls: a reduction", IEEE Trans.
+    Autom. Control 27(4):869-879, 1982.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..controllers.base import Reference
+
+
+def lead_reference(ref: Reference, h: float) -> Reference:
+    """The reference h seconds on, from its own derivatives (second order; ddq held)."""
+    return Reference(ref.q + h * ref.dq + (0.5 * h * h) * ref.ddq, ref.dq + h * ref.ddq, ref.ddq)
+
+
+def predict_position(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, h: float) -> np.ndarray:
+    """q h seconds on at the estimated velocity and acceleration (an observer that carries nothing)."""
+    return q + h * qd + (0.5 * h * h) * qdd
+
+
+class LawInputs:
+    """What the law sees each cycle: the position and reference at the instant its torque acts.
+
+    lead: seconds from the sample to that instant (0: the law sees the sample, unchanged).
+    carried: the estimator already predicts over the delay (a torque-driven observer with
+    torque_delay): its position estimate `est.q` is used as it is; otherwise the position is
+    carried at the estimate's velocity and acceleration.
+    """
+
+    def __init__(self, lead: float, carried: bool):
+        self.lead = float(lead)
+        self.carried = bool(carried)
+
+    def __call__(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                 ref: Reference) -> tuple[np.ndarray, Reference]:
+        h = self.lead
+        if h <= 0.0:
+            return q, ref
+        q_est = est.q if self.carried else None
+        q_law = predict_position(q, qd, qdd, h) if q_est is None else q_est
+        return q_law, lead_reference(ref, h)

@@ -1,0 +1,49 @@
+# The paper's 2-DOF cable-driven robot with the paper's ideal sensor (control_law.md section 1): the
+# robot of the paper's study (runs/study_case1.yaml, `cdr-rt compare`). The shipped robots
+# (paper_2dof.yaml and its protocol variants) carry a 17-bit joint encoder instead.
+# Motor and cable values are the paper's; the rigid part is a documented substitute
+# (vertical planar 2-link arm of uniform rods): label results "substitute rigid part".
+name: paper-2dof-ideal
+buses:
+  sim0:
+    interface: cdr_sim        # the simulated robot; on a robot PC: socketcan / can0
+    channel: paper-2dof-ideal
+    bitrate: 1000000
+joints:
+  - name: shoulder
+    bus: sim0
+    driver:
+      protocol: cia402
+      node_id: 1
+      gear_ratio: 10.0          # motor turns per joint turn
+      cia402: {rated_torque: 10.0, counts_per_rev: 131072}   # 0x6076 [N m, motor side]; 17-bit motor encoder
+    limits: {torque: 200.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
+  - name: elbow
+    bus: sim0
+    driver:
+      protocol: cia402
+      node_id: 2
+      gear_ratio: 10.0
+      cia402: {rated_torque: 10.0, counts_per_rev: 131072}
+    limits: {torque: 200.0, position_min_deg: -150, position_max_deg: 150, tracking_error_deg: 20}
+plant:
+  motor:
+    inertia: [0.5, 0.2]       # I   [kg m^2]
+    damping: [0.1, 0.02]      # Dm  [N m s/rad]
+  cable:
+    stiffness: [2.0e4, 1.0e4] # KP  [N m/rad]
+    damping: [50.0, 40.0]     # KD  [N m s/rad]
+  links:                      # substitute rigid part
+    model: planar_2r
+    masses: [2.0, 1.0]
+    lengths: [0.4, 0.3]
+    com_fraction: 0.5
+    gravity: 9.81
+  friction:
+    viscous: [0.5, 0.3]
+    coulomb: [1.0, 0.5]
+    velocity_scale: 0.01
+  sensor:
+    location: joint
+    bits: null                # ideal, as in the paper
+  substeps: 5
