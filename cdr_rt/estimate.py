@@ -29,10 +29,11 @@ from .record import CycleRecord
 
 class EstimateStage:
     def __init__(self, cfg: EstimationConfig, period: float, n: int, mbar: np.ndarray | None,
-                 torque_lag: int = 0):
+                 torque_lag: int = 0, acts_at_sync: bool = True):
         self.T = period
         self.n = n
         self.torque_lag = torque_lag
+        self.acts_at_sync = acts_at_sync      # the command acts at the next SYNC, not on arrival
         self.cfg = self._lagged(cfg)
         self.gap = self.cfg.max_gap_periods * period
         self.est = make_estimator(self.cfg, period, mbar=mbar)
@@ -71,14 +72,21 @@ class EstimateStage:
         self.est.reset(rec.q.copy(), rec.qd.copy(), rec.qdd.copy())
 
     def _law_inputs(self) -> LawInputs:
-        """The predictor over the drives' sample-to-torque delay (`estimation.predict`)."""
-        lead = self.torque_lag * self.T if self.cfg.predict else 0.0
-        return LawInputs(lead, carried=getattr(self.est, "torque_delay", 0) > 0)
+        """The predictor over the drives' sample-to-torque delay (`estimation.predict`): a fixed lead
+        where the command acts at the next SYNC, else from each sample's stamp to the command."""
+        if not self.cfg.predict:
+            return LawInputs(0.0)
+        if self.acts_at_sync:
+            return LawInputs(self.torque_lag * self.T)
+        return LawInputs(0.0, on_arrival=True, max_lead=(self.torque_lag + 1) * self.T)
 
-    def law_inputs(self, rec: CycleRecord):
+    def law_inputs(self, rec: CycleRecord, now: float):
         """(q, reference) for the law: at the instant its torque acts where `estimation.predict` says so,
         else the sample's own (rec.q, rec.ref, which the metrics and the safety stage keep)."""
-        return self.law(self.est, rec.q, rec.qd, rec.qdd, rec.ref)
+        law = self.law
+        if not law.active:
+            return rec.q, rec.ref
+        return law(self.est, rec.q, rec.qd, rec.qdd, rec.ref, rec.dt, rec.stamp, now)
 
     def update(self, rec: CycleRecord, tau_last: np.ndarray) -> None:
         finite = self._prepare(rec.q_raw, rec.stamp, rec.fresh, self.last_stamp, rec.q, rec.qd, self.T, self.gap,

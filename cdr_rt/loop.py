@@ -133,7 +133,8 @@ class ControlLoop:
         self._drive_timed_feedback = any(d.feedback_on_drive_timer for d in drivers)
         self._telemetry_names: tuple = (None, None, None, None)
         self.estimate = EstimateStage(run.controller.estimation, self.T, self.n, self.ctrl.p.get("mbar"),
-                                      torque_lag=self.feedback_delay)
+                                      torque_lag=self.feedback_delay,
+                                      acts_at_sync=lc.sync == "periodic" and any(d.needs_sync for d in drivers))
         self.tau = np.zeros(self.n)              # torque sent last cycle (after safety)
         self._state = LoopState.CONFIGURED
         self.reaction: Reaction | None = None
@@ -486,7 +487,7 @@ class ControlLoop:
             if self.inbox.pending:
                 self._apply(rec, CONTROLLER_REQUESTS)
             ctrl = self.ctrl
-            q_law, ref_law = self.estimate.law_inputs(rec)      # at the instant the torque acts
+            q_law, ref_law = self.estimate.law_inputs(rec, self.clock.now())   # at the instant the torque acts
             rec.tau_cmd[:] = ctrl.update(Measurement(q_law, rec.qd, rec.qdd, self.tau, rec.hold), ref_law)
             tau: np.ndarray | None = safety.torque_ok(ctrl, rec.tau_cmd) \
                 if fast and type(ctrl) is LeanController else None

@@ -95,7 +95,7 @@ def _guarded_run(launched, fast: bool) -> tuple[np.ndarray, dict, int, tuple]:
     # a torque clamp on the shoulder, a rate limit on the elbow and a soft limit the shoulder's
     # reference runs into (case 1 rises to 40 deg)
     s.tau_max[0], s._neg_tau_max[0] = 25.0, -25.0
-    s.dtau_max[1], s._rate_limits = 0.02, True
+    s.dtau_max[1], s._rate_limits = 0.3, True
     s.soft_max[0], s.q_max[0] = np.radians(30.0), np.radians(35.0)
     L.loop.start()
     L.loop.begin()

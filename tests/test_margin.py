@@ -17,15 +17,25 @@ def default_margin():
 
 
 def test_shipped_robot_gains_keep_a_margin_on_every_joint(default_margin):
+    """The elbow's limit is found (bracketed, not assumed); the shoulder (motor inertia 0.5, the
+    torque-driven observer's own J in the TDE pairing) tracks up to the search cap, and the tool
+    says so rather than inventing a limit."""
+    elbow = next(j for j in default_margin.joints if j.joint == "elbow")
+    assert elbow.first_unstable is not None, elbow
+    assert elbow.mbar_max < elbow.first_unstable <= 1.05 * elbow.mbar_max + 1e-3
     for jm in default_margin.joints:
-        assert jm.first_unstable is not None, jm          # the limit was found, not assumed
-        assert jm.mbar_max < jm.first_unstable <= 1.05 * jm.mbar_max + 1e-3
+        if jm.first_unstable is None:
+            assert jm.mbar_max >= 4 * jm.mbar, jm        # stable far above the configured value
+            assert any(jm.joint in note and "no instability found" in note for note in default_margin.notes)
         assert jm.fraction <= WARN_FRACTION, jm           # below the warning threshold
     assert default_margin.warnings() == []
 
 
-def test_the_paper_mbar_on_the_robot_pipeline_is_warned_about():
-    run = lockstep_run("cia402", **{"controller.gains.mbar": [0.15, 0.15]})
+def test_an_mbar_past_half_its_limit_is_warned_about(default_margin):
+    """The paper's elbow Mbar (0.15) is 30 % of the elbow's limit on the shipped pipeline (the
+    predictor and the torque-driven observer moved it from ~0.2 to ~0.5); twice that is warned about."""
+    elbow = next(j for j in default_margin.joints if j.joint == "elbow")
+    run = lockstep_run("cia402", **{"controller.gains.mbar": [0.15, 0.6 * elbow.mbar_max]})
     rep = margin(run, duration=4.0, delays=False)
     w = rep.warnings()
     assert len(w) == 1 and "joint elbow" in w[0] and "lower it" in w[0]

@@ -8,15 +8,19 @@ import pytest
 import cdr_rt.figures as F
 from cdr_rt.cli import main
 from cdr_rt.compare import PAPER_CONTROLLERS, plan_case
-from cdr_rt.config import to_plain
+from cdr_rt.config import load_run, to_plain
 from cdr_rt.study import simulate, with_overrides
 
 from helpers import CONFIGS, with_controller
 
 
 @pytest.fixture(scope="module")
-def case1_metrics(run_cfg):
-    return {name: simulate(with_controller(run_cfg, name), record=False).metrics[0]
+def case1_metrics():
+    """The paper's study: its robot with the ideal sensor (runs/study_case1.yaml; the shipped robots
+    carry a 17-bit encoder, on which the study's unfiltered laws are not meant to run)."""
+    study = load_run(CONFIGS / "runs" / "study_case1.yaml")
+    assert study.robot.plant.sensor.bits is None
+    return {name: simulate(with_controller(study, name), record=False).metrics[0]
             for name in ("pid_nftsm", "wang_nftsm", "van_pid_nftsm")}
 
 

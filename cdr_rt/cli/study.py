@@ -185,7 +185,7 @@ def register(sub) -> None:
     p.add_argument("--controllers", default=default_ctrls, metavar="A,B",
                    help="comma-separated controller names: files of the shipped controllers folder")
     p.add_argument("--robot", default=str(paths.config("robots", "paper_2dof_ideal.yaml")), metavar="ROBOT.yaml",
-                   help="robot file (default: the paper robot with the paper's ideal sensor, robots/paper_2dof_ideal.yaml)")
+                   help="robot file (default: the paper's robot and ideal sensor, robots/paper_2dof_ideal.yaml)")
     p.add_argument("--out", default=None, metavar="DIR", help="folder for the figures, tables and metrics")
     p.add_argument("--json", default=None, metavar="FILE", help="write the metrics as JSON")
     _figure_format(p, "--format")

@@ -32,12 +32,12 @@ import numpy as np
 from ..controllers.base import Reference
 
 
-def lead_reference(ref: Reference, h: float) -> Reference:
+def lead_reference(ref: Reference, h: float | np.ndarray) -> Reference:
     """The reference h seconds on, from its own derivatives (second order; ddq held)."""
     return Reference(ref.q + h * ref.dq + (0.5 * h * h) * ref.ddq, ref.dq + h * ref.ddq, ref.ddq)
 
 
-def predict_position(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, h: float) -> np.ndarray:
+def predict_position(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, h: float | np.ndarray) -> np.ndarray:
     """q h seconds on at the estimated velocity and acceleration (an observer that carries nothing)."""
     return q + h * qd + (0.5 * h * h) * qdd
 
@@ -45,21 +45,42 @@ def predict_position(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, h: float) -
 class LawInputs:
     """What the law sees each cycle: the position and reference at the instant its torque acts.
 
-    lead: seconds from the sample to that instant (0: the law sees the sample, unchanged).
-    carried: the estimator already predicts over the delay (a torque-driven observer with
-    torque_delay): its position estimate `est.q` is used as it is; otherwise the position is
-    carried at the estimate's velocity and acceleration.
+    Two kinds of drive: a command that acts at the next SYNC after the sample (CiA 402 on a
+    periodic SYNC): a fixed `lead` [s] from the sample; and a command that acts on arrival (MIT,
+    ODrive, a SYNC the loop sends after its commands): from each joint's sample stamp to the
+    command's instant `now`, capped at `max_lead` (a stale sample is the estimate's business, not
+    the predictor's). lead = 0 and not on_arrival: the law sees the sample, unchanged.
+
+    An estimator that carries its estimate over its `torque_delay` intervals (a torque-driven
+    observer: cdr_rt.estimators.base) has done that much of the prediction with the torques it
+    knows; the rest, and all of it for one that does not, is carried at the estimated velocity and
+    acceleration from its position estimate.
     """
 
-    def __init__(self, lead: float, carried: bool):
+    def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0):
         self.lead = float(lead)
-        self.carried = bool(carried)
+        self.on_arrival = bool(on_arrival)
+        self.max_lead = float(max_lead)
 
-    def __call__(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
-                 ref: Reference) -> tuple[np.ndarray, Reference]:
-        h = self.lead
-        if h <= 0.0:
+    @property
+    def active(self) -> bool:
+        return self.on_arrival or self.lead > 0.0
+
+    def horizon(self, stamp: np.ndarray, now: float) -> np.ndarray | float:
+        """Seconds from each joint's sample to the instant the torque acts."""
+        if not self.on_arrival:
+            return self.lead
+        return np.clip(now - stamp, 0.0, self.max_lead)
+
+    def __call__(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, ref: Reference,
+                 dt: np.ndarray | None = None, stamp: np.ndarray | None = None,
+                 now: float = 0.0) -> tuple[np.ndarray, Reference]:
+        if not self.active:
             return q, ref
-        q_est = est.q if self.carried else None
-        q_law = predict_position(q, qd, qdd, h) if q_est is None else q_est
-        return q_law, lead_reference(ref, h)
+        h = self.horizon(q if stamp is None else stamp, now) if self.on_arrival else self.lead
+        delay = getattr(est, "torque_delay", 0)
+        q_est = est.q if getattr(est, "METHOD", "filters") != "filters" else None
+        base = q if q_est is None else q_est
+        carried = delay * (est.period if dt is None else dt) if q_est is not None else 0.0
+        rest = np.maximum(h - carried, 0.0)
+        return predict_position(base, qd, qdd, rest), lead_reference(ref, h)

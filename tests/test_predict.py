@@ -1,0 +1,93 @@
+"""The predictor that feeds the law the state and reference at the instant its torque acts
+(cdr_rt.estimators.predict, estimation.predict)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cdr_rt.controllers.base import Reference
+from cdr_rt.estimate import EstimateStage
+from cdr_rt.estimation import EstimationConfig, make_estimator
+from cdr_rt.estimators import KalmanConfig
+from cdr_rt.estimators.predict import LawInputs, lead_reference, predict_position
+from cdr_rt.record import CycleRecord
+
+from helpers import controller_cfg
+
+T = 0.001
+
+
+def test_a_quadratic_reference_and_a_constant_acceleration_are_carried_exactly():
+    a, v, p = np.array([2.0, -1.0]), np.array([0.3, 0.1]), np.array([0.5, -0.2])
+    h = 0.0017
+    ref = lead_reference(Reference(p, v, a), h)
+    np.testing.assert_allclose(ref.q, p + v * h + 0.5 * a * h * h, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(ref.dq, v + a * h, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(ref.ddq, a)
+    np.testing.assert_allclose(predict_position(p, v, a, h), ref.q, rtol=0, atol=1e-15)
+
+
+def test_without_a_lead_the_law_sees_the_sample_itself():
+    q, qd, qdd = np.array([0.1, 0.2]), np.ones(2), np.zeros(2)
+    ref = Reference(np.zeros(2), np.zeros(2), np.zeros(2))
+    law = LawInputs(0.0)
+    assert not law.active
+    q_law, ref_law = law(None, q, qd, qdd, ref)
+    assert q_law is q and ref_law is ref
+
+
+def test_on_arrival_the_horizon_runs_from_each_stamp_to_the_command_and_is_capped():
+    law = LawInputs(0.0, on_arrival=True, max_lead=2 * T)
+    stamp = np.array([1.0 - 0.25 * T, 1.0 - 5 * T])      # a fresh sample, and a stale one
+    np.testing.assert_allclose(law.horizon(stamp, 1.0), [0.25 * T, 2 * T])
+    assert np.all(law.horizon(np.array([1.1, 1.1]), 1.0) == 0.0)     # a stamp after now: no lead
+
+
+def _kalman(delay: int):
+    cfg = EstimationConfig(method="kalman", torque_delay=delay,
+                           kalman=KalmanConfig(bandwidth_hz=(70.0,), torque_input=True, inertia=(0.5, 0.2)))
+    return make_estimator(cfg, T)
+
+
+def test_a_torque_driven_observer_carries_its_own_part_and_the_predictor_only_the_rest():
+    """A free joint under a known torque: the observer with torque_delay 1 has carried its estimate
+    one interval with the torque it knows; the law's position over one interval is that estimate,
+    over 1.5 intervals that estimate carried half an interval more."""
+    est = _kalman(1)
+    J, tau = np.array([0.5, 0.2]), np.array([0.1, -0.05])
+    est.reset(np.zeros(2))
+    q, v = np.zeros(2), np.zeros(2)
+    hist = [np.zeros(2)]
+    for _ in range(300):                        # the sample lags the torque by one interval
+        applied = hist.pop(0)
+        q = q + v * T + 0.5 * applied / J * T * T
+        v = v + applied / J * T
+        hist.append(tau)
+        qd, qdd = est.update(q, None, tau)
+    ref = Reference(np.zeros(2), np.zeros(2), np.zeros(2))
+    q1, _ = LawInputs(T)(est, q, qd, qdd, ref)
+    np.testing.assert_allclose(q1, est.q, rtol=0, atol=1e-15)
+    q_true_next = q + v * T + 0.5 * tau / J * T * T
+    assert np.all(np.abs(q1 - q_true_next) < 1e-7)      # the state where the next torque acts
+    q15, _ = LawInputs(1.5 * T)(est, q, qd, qdd, ref)
+    np.testing.assert_allclose(q15, est.q + 0.5 * T * qd + 0.125 * T * T * qdd, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("at_sync", [True, False])
+def test_the_estimate_stage_leads_by_the_protocols_delay(at_sync):
+    """CiA 402 on a periodic SYNC: a fixed lead of the feedback delay; a command that acts on
+    arrival: from the sample's stamp to now. `predict: false`: the sample and its reference."""
+    cfg = controller_cfg("pid_nftsm_robot").estimation
+    assert cfg.predict
+    stage = EstimateStage(cfg, T, 2, np.array([0.15, 0.09]), torque_lag=1, acts_at_sync=at_sync)
+    rec = CycleRecord(2, T)
+    rec.q[:], rec.qd[:], rec.qdd[:] = 0.1, 0.5, 0.0
+    rec.stamp[:] = 2.0 - 0.6 * T
+    stage.est.reset(rec.q.copy(), rec.qd.copy())
+    rec.ref = Reference(np.zeros(2), np.full(2, 1.0), np.zeros(2))
+    _, ref = stage.law_inputs(rec, 2.0)
+    np.testing.assert_allclose(ref.q, np.full(2, T if at_sync else 0.6 * T))
+    off = EstimateStage(dataclasses.replace(cfg, predict=False), T, 2, np.array([0.15, 0.09]), torque_lag=1)
+    q, ref = off.law_inputs(rec, 2.0)
+    assert q is rec.q and ref is rec.ref
