@@ -34,6 +34,10 @@ from .config import RunConfig
 from .study import simulate, with_overrides
 
 WARN_FRACTION = 0.5
+# "not tracking" is 10x the configured pipeline's own worst error after 1 s, and never less than this
+# [deg]: a TDE loop past its limit can settle into a bounded oscillation (friction holds it) far below
+# a degree and 10x the accuracy of a 17-bit pipeline, which a 1-deg floor called stable.
+UNSTABLE_FLOOR_DEG = 0.1
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,7 @@ class MarginReport:
     criterion: str
     runs: int
     notes: list[str] = field(default_factory=list)
+    bound_deg: float = math.nan    # the criterion's error bound
 
     def warnings(self, threshold: float = WARN_FRACTION) -> list[str]:
         return [f"joint {m.joint}: Mbar {m.mbar:g} is {100 * m.fraction:.0f} % of its stability limit "
@@ -155,7 +160,7 @@ def margin(run: RunConfig, duration: float = 8.0, iterations: int = 5, grid: int
     ref = pipe.simulate(record=False).metrics[0]
     runs += 1
     if bound_deg is None:
-        bound_deg = max(10.0 * max(ref["max_deg_after_1s"]), 1.0) if not ref["diverged"] else 1.0
+        bound_deg = max(10.0 * max(ref["max_deg_after_1s"]), UNSTABLE_FLOOR_DEG) if not ref["diverged"] else 1.0
     criterion = (f"unstable = diverged, or max tracking error after 1 s above {bound_deg:.3g} deg, "
                  f"case {run.case.name} for {duration:g} s")
 
@@ -225,4 +230,4 @@ def margin(run: RunConfig, duration: float = 8.0, iterations: int = 5, grid: int
                 jm.delay_max = 0
         notes.append("extra delay: periods of feedback delay the law does not know of, on every joint at once, "
                      "at the configured Mbar")
-    return MarginReport(run.controller.type, out, criterion, runs, notes)
+    return MarginReport(run.controller.type, out, criterion, runs, notes, bound_deg)

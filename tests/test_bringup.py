@@ -194,14 +194,16 @@ def test_jog_catches_a_wrong_direction_or_gear_ratio(tmp_path, protocol, case):
 
 def test_a_drive_that_pushes_against_its_torque_is_stopped_and_named(tmp_path):
     """A drive whose torque polarity disagrees with its position (a drive setting no robot file value
-    fixes): the hold runs away, the safety stage stops it, the jog says so."""
+    fixes): the hold runs away, the safety stage stops it, the jog says so. The hold estimates without
+    a torque model (the filters): a torque-driven observer assumes the very polarity the jog checks."""
     path = robot_file(tmp_path)
+    run = run_file(path, controller="pid_nftsm_robot_filters")
 
     class Reversed(Units):
         def motor_torque(self, tau: float) -> float:
             return -super().motor_torque(tau)
 
-    with true_robot(path) as sim, Rig.open(path, lockstep=True) as rig:
+    with true_robot(path) as sim, Rig.open(run, lockstep=True) as rig:
         rig.drivers[0].units = Reversed(rig.drivers[0].cfg)
         res = jog(rig, "shoulder", 5.0)
         assert not any(tw.torque_enabled for tw in sim.twins)                   # the safe state

@@ -103,7 +103,7 @@ def _robot_text():
      "one of"),
     (("limits: {torque: 200.0, position_min", "limits: {position_min"), "joints[0].limits.torque", "missing required"),
     (("- name: shoulder\n    bus: sim0", "- name: shoulder\n    bus: can9"), "joints[0].bus", "no bus 'can9'"),
-    (("bits: null", "bits: 40"), "plant.sensor.bits", "[1, 32]"),
+    (("bits: 17", "bits: 40"), "plant.sensor.bits", "[1, 32]"),
 ], ids=["dup-node", "vec-len", "protocol", "missing-torque", "bus", "bits"])
 def test_bad_robot(tmp_path, edit, key, phrase):
     text = _robot_text()

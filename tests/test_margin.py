@@ -57,7 +57,8 @@ def test_the_margin_is_the_can_loops_margin(launched, default_margin):
     elbow Mbar 20 % below the limit it found tracks, one 20 % above it does not."""
     logging.getLogger("cdr_rt").setLevel(logging.CRITICAL)
     elbow = next(j for j in default_margin.joints if j.joint == "elbow")
-    bound = 1.0                                           # the tool's own criterion for this case
+    bound = default_margin.bound_deg                      # the tool's own criterion for this case
+    assert 0.1 <= bound < 1.0
     below = _can_loop_max_after_1s(launched, [0.15, 0.8 * elbow.mbar_max])
     above = _can_loop_max_after_1s(launched, [0.15, 1.2 * elbow.first_unstable])
     assert below < 0.2 * bound and above > bound, (below, above)
