@@ -22,10 +22,10 @@ gains:
   eps: [0.5, 0.3]
   theta: 0.5
   varphi: 0.01
-  # Mbar per joint with a TDE stability margin (cdr-rt margin configs/runs/default.yaml): the
-  # pipeline's limits are ~0.46 (shoulder) and ~0.195 (elbow, motor inertia 0.2); the paper's 0.15
-  # is 77 % of the elbow's limit and lost it on emulated and real wall-clock jitter. 0.09 is 46 %,
-  # at no cost in the lockstep CAN loop (RMS after 1 s 0.039/0.038 deg against 0.039/0.039).
+  # Mbar per joint with a TDE stability margin (`cdr-rt margin RUN`, docs/accuracy.md): on this
+  # pipeline the limits are 0.69/0.45 (CiA 402), 0.89/0.46 (MIT), 0.31/>0.72 (ODrive), so 0.15/0.09 is at
+  # most 48 % of a limit (ODrive's shoulder); the filters of the old default had 0.46/0.195, where the
+  # paper's elbow 0.15 (77 %) lost it on emulated and real wall-clock jitter.
   mbar: [0.15, 0.09]
 # The estimation a real encoder and the bus's delays need (docs/accuracy.md): a Kalman filter with the
 # applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimators/kalman.py),

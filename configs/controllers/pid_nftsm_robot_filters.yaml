@@ -20,8 +20,10 @@ gains:
   eps: [0.5, 0.3]
   theta: 0.5
   varphi: 0.01
-  mbar: [0.15, 0.09]        # per joint, with a TDE margin (pid_nftsm_robot.yaml says why)
+  mbar: [0.15, 0.07]        # per joint: the elbow at 0.09 is 56 % of its TDE limit on this pipeline (cdr-rt margin)
 estimation:
   tde_delay: 1
   velocity_filter: {order: 2, cutoff_hz: 70.0}     # Butterworth on the velocity difference
-  nhat_filter: {order: 1, cutoff_hz: 150.0}        # first order on Nhat as a whole
+  # first order on Nhat as a whole at the old default's 50 Hz: at 150 Hz (the Kalman default's) the
+  # ODrive robot oscillates (RMS after 1 s 0.11/0.58 deg, docs/accuracy.md)
+  nhat_filter: {order: 1, cutoff_hz: 50.0}
