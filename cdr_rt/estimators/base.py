@@ -66,6 +66,22 @@ def per_joint(values, shape: tuple[int, ...], name: str) -> np.ndarray:
         raise ValueError(f"{name}: {a.size} values do not fit joints shaped {shape}") from None
 
 
+def carry_step(z, out, u, b0, tau_j, dt, period, max_gap, q_now, first):
+    """One interval of the carry over torque_delay (q_now, out[0] = qd advanced under tau_j with the
+    model's f = out[1] - b0 u held); first: start from the estimate at the sample (z[0], z[1])."""
+    for i in range(u.shape[0]):
+        h = dt[i]
+        if not (h > 0.0 and h <= max_gap):
+            h = period
+        if first:
+            q_now[i] = z[0, i]
+            out[0, i] = z[1, i]
+        a = out[1, i] - b0[i] * u[i] + b0[i] * tau_j[i]
+        v = out[0, i]
+        q_now[i] += h * v + 0.5 * h * h * a
+        out[0, i] = v + h * a
+
+
 class KernelEstimator:
     """Common state handling for an estimator whose step is a compiled kernel.
 
@@ -92,6 +108,7 @@ class KernelEstimator:
         if self.torque_input and self.mbar is not None and not np.all(self.mbar > 0):
             raise ValueError(f"estimation.method {self.METHOD!r}: Mbar must be > 0, got {self.mbar}")
         self._step = compiled(type(self).STEP)
+        self._carry = compiled(carry_step)
         self._z: np.ndarray | None = None
         self._q_now: np.ndarray | None = None
         self._shape: tuple[int, ...] = ()
@@ -162,16 +179,12 @@ class KernelEstimator:
         if self.torque_delay:
             # the sample is torque_delay intervals old: carry (q, qd) over them through the model with the
             # torques that acted since (oldest first), exact for the model's constant f
-            b0 = self._b0flat
-            f = out[1] - b0 * u
-            h = np.where((dtf > 0) & (dtf <= self.max_gap), dtf, self.period)
-            p, v = self._z[0].copy(), self._z[1].copy()
-            for tau_j in self._tau_hist:
-                a = f + b0 * tau_j
-                p += h * v + 0.5 * h * h * a
-                v += h * a
-            out[0] = v
-            self._q_now = p.reshape(shape)
+            q_now = np.empty(qf.size)
+            carry = self._carry
+            carry(self._z, out, u, self._b0flat, self._tau_hist[0], dtf, self.period, self.max_gap, q_now, 1)
+            for tau_j in self._tau_hist[1:]:
+                carry(self._z, out, u, self._b0flat, tau_j, dtf, self.period, self.max_gap, q_now, 0)
+            self._q_now = q_now.reshape(shape)
         if len(shape) == 1:
             self.qd, self.qdd = out[0], out[1]
         else:
@@ -219,6 +232,8 @@ class KernelEstimator:
         v = np.zeros(p.shape[1])
         self._step(z, p, v, np.full(p.shape[1], self.period), v, v, np.empty((2, p.shape[1])),
                    self.period, self.max_gap)
+        self._carry(z, np.zeros((2, p.shape[1])), v, v, v, np.full(p.shape[1], self.period), self.period,
+                    self.max_gap, np.empty(p.shape[1]), 1)
 
 
 

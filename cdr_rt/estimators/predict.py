@@ -78,9 +78,8 @@ class LawInputs:
         if not self.active:
             return q, ref
         h = self.horizon(q if stamp is None else stamp, now) if self.on_arrival else self.lead
-        delay = getattr(est, "torque_delay", 0)
-        q_est = est.q if getattr(est, "METHOD", "filters") != "filters" else None
-        base = q if q_est is None else q_est
-        carried = delay * (est.period if dt is None else dt) if q_est is not None else 0.0
-        rest = np.maximum(h - carried, 0.0)
-        return predict_position(base, qd, qdd, rest), lead_reference(ref, h)
+        if getattr(est, "METHOD", "filters") == "filters":         # carries nothing: all of h from the sample
+            return predict_position(q, qd, qdd, h), lead_reference(ref, h)
+        delay = est.torque_delay
+        rest = np.maximum(h - delay * (est.period if dt is None else dt), 0.0) if delay else h
+        return predict_position(est.q, qd, qdd, rest), lead_reference(ref, h)
