@@ -12,7 +12,10 @@ gains:
   k2: 1.0
   beta: 0.6
   mbar: [0.15, 0.09]        # per joint, with a TDE margin (pid_nftsm_robot.yaml says why)
+# the estimation of pid_nftsm_robot.yaml (kalman with torque input, the predictor, Nhat 150 Hz)
 estimation:
   tde_delay: 1
-  velocity_filter: {order: 2, cutoff_hz: 70.0}
-  nhat_filter: {order: 1, cutoff_hz: 50.0}
+  method: kalman
+  kalman: {bandwidth_hz: 70.0, torque_input: true, inertia: [0.75, 0.4]}
+  predict: true
+  nhat_filter: {order: 1, cutoff_hz: 150.0}
