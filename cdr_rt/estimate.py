@@ -34,6 +34,11 @@ class EstimateStage:
         self.n = n
         self.torque_lag = torque_lag
         self.acts_at_sync = acts_at_sync      # the command acts at the next SYNC, not on arrival
+        # a sample the loop's own frame triggers (an MIT reply, a TPDO after the SYNC the loop sends) is
+        # stamped at its instant: two of them close together after a late wake are that close. A sample
+        # on a clock of its own (a periodic SYNC, a drive's timer) read in a burst is a period apart
+        # whatever its receive stamps say.
+        self.min_spacing = 0.05 if (not acts_at_sync and torque_lag > 0) else 0.5
         self.cfg = self._lagged(cfg)
         self.gap = self.cfg.max_gap_periods * period
         self.est = make_estimator(self.cfg, period, mbar=mbar)
@@ -51,7 +56,7 @@ class EstimateStage:
         cycle holds the GIL for half a second, longer than the drives' command deadline."""
         rec = CycleRecord(self.n, self.T)
         self._prepare(rec.q_raw, rec.stamp, rec.fresh, np.full(self.n, -np.inf), rec.q, rec.qd, self.T, self.gap,
-                      np.zeros(self.n), rec.dt, rec.hold, np.zeros(3))
+                      np.zeros(self.n), rec.dt, rec.hold, np.zeros(3), self.min_spacing)
 
     def _lagged(self, cfg: EstimationConfig) -> EstimationConfig:
         """A torque shows in the samples `torque_lag` periods after it is commanded (the drive's
@@ -90,7 +95,7 @@ class EstimateStage:
 
     def update(self, rec: CycleRecord, tau_last: np.ndarray) -> None:
         finite = self._prepare(rec.q_raw, rec.stamp, rec.fresh, self.last_stamp, rec.q, rec.qd, self.T, self.gap,
-                               self._q, rec.dt, rec.hold, self._flags)
+                               self._q, rec.dt, rec.hold, self._flags, self.min_spacing)
         rec.finite = finite
         if not finite:            # the safety stage faults on it; nothing to estimate from
             rec.q[:] = rec.q_raw
@@ -107,7 +112,7 @@ class EstimateStage:
 
 
 @compiled_or_plain
-def _prepare(q_raw, stamp, fresh, last_stamp, q_prev, qd_prev, T, gap, q_out, dt_out, hold_out, flags):
+def _prepare(q_raw, stamp, fresh, last_stamp, q_prev, qd_prev, T, gap, q_out, dt_out, hold_out, flags, min_spacing):
     """Per joint: the sample to feed (a fresh one, or the prediction from the last estimate), its
     spacing from the previous one, and whether the TDE must hold; the bookkeeping in one call."""
     n = q_raw.shape[0]
@@ -129,7 +134,7 @@ def _prepare(q_raw, stamp, fresh, last_stamp, q_prev, qd_prev, T, gap, q_out, dt
             dt = T
             last_stamp[j] += T
             extrapolated += 1
-        if not dt > 0.5 * T:    # a repeat (same stamp) or a burst: read at the nominal spacing
+        if not dt > min_spacing * T:    # a repeat (same stamp) or a burst: read at the nominal spacing
             dt = T
         is_gap = fresh[j] and dt > gap
         if is_gap:
