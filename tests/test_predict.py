@@ -91,3 +91,17 @@ def test_the_estimate_stage_leads_by_the_protocols_delay(at_sync):
     off = EstimateStage(dataclasses.replace(cfg, predict=False), T, 2, np.array([0.15, 0.09]), torque_lag=1)
     q, ref = off.law_inputs(rec, 2.0)
     assert q is rec.q and ref is rec.ref
+
+
+@pytest.mark.parametrize("at_sync", [True, False])
+def test_samples_close_together_keep_their_spacing_only_where_the_loop_triggers_them(at_sync):
+    """Two samples 0.1 T apart: MIT's replies (triggered by the loop's commands, stamped at their
+    instant) are that far apart; TPDOs of a periodic SYNC read in a burst are a period apart
+    whatever their receive stamps say."""
+    cfg = controller_cfg("pid_nftsm_robot").estimation
+    stage = EstimateStage(cfg, T, 2, np.array([0.15, 0.09]), torque_lag=1, acts_at_sync=at_sync)
+    rec = CycleRecord(2, T)
+    stage.reset(np.zeros(2), np.full(2, 1.0))
+    rec.q_raw[:], rec.stamp[:], rec.fresh[:] = 1e-4, 1.0 + 0.1 * T, True
+    stage.update(rec, np.zeros(2))
+    np.testing.assert_allclose(rec.dt, T if at_sync else 0.1 * T)
