@@ -100,7 +100,7 @@ def bench_controllers(t: Table, quick: bool) -> None:
 
 
 def bench_plant(t: Table, quick: bool) -> None:
-    base = _run_cfg("default")
+    base = _run_cfg("study_case1")      # the paper's ideal sensor: the sub-step row measures integration, not counts
 
     paper = dataclasses.replace(base, controller=load_section("controller", CONFIGS / "controllers" / "pid_nftsm.yaml",
                                                               2))

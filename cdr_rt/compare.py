@@ -61,7 +61,7 @@ def plan_case(case_path: str | Path, controllers: Sequence[str] = PAPER_CONTROLL
               variant_controllers: Sequence[str] | None = ("pid_nftsm",)) -> list[Planned]:
     """Every run of a case, validated (no simulation yet): each controller, and for a case with
     variants, the proposed one per variant. Errors surface here, before any work."""
-    robot = load_section("robot", robot_path or paths.config("robots", "paper_2dof.yaml"))
+    robot = load_section("robot", robot_path or paths.config("robots", "paper_2dof_ideal.yaml"))   # the paper's sensor
     cdir = Path(controllers_dir or paths.config("controllers"))
     loop = build(LoopConfig, {"clock": "lockstep"}, Ctx("<defaults>", {}))
     safety = build(SafetyConfig, {}, Ctx("<defaults>", {}))

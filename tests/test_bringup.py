@@ -15,18 +15,19 @@ from cdr_rt.bringup import model
 from cdr_rt.bringup.identify import identify
 from cdr_rt.bringup.jog import jog
 from cdr_rt.bringup.probe import clear_errors, inspect
-from cdr_rt.bringup.rig import BringupRefused, PoseReference, Rig
+from cdr_rt.bringup.rig import BringupRefused, PoseReference, Rig, hold_estimation
 from cdr_rt.bringup.sdo import transfer
 from cdr_rt.bringup.zero import zero
 from cdr_rt.calibration import calibration_path, load_calibration
 from cdr_rt.cli import main
-from cdr_rt.config import load_run, load_section
+from cdr_rt.config import load_run, load_section, to_plain
 from cdr_rt.launch import launch
 from cdr_rt.margin import study_equivalent
 from cdr_rt.study import with_overrides
 from drivers.base import Units
 
 from bringup_helpers import degrees, robot_file, run_file, true_robot, variant
+from helpers import CONFIGS
 from drives_helpers import TwinHost
 from drives_helpers import robot as shipped_robot
 
@@ -170,6 +171,8 @@ def test_jog_catches_a_wrong_direction_or_gear_ratio(tmp_path, protocol, case):
         edits = tuple((a.replace("10.0", "4.0"), b.replace("5.0", "2.0")) for a, b in edits)
     if protocol == "odrive" and case == "gear_ratio":     # the wrong file must still be valid: its drive
         edits += (("current_limit: 70.0", "current_limit: 140.0"),)   # gives the torque limit at half the gear
+    if protocol == "cia402" and case == "gear_ratio":    # and its 0x6072 (300 N m at gear 10) still gives it
+        edits += (("torque: 200.0", "torque: 140.0"),)
     wrong = variant(true, case, edits)
     with true_robot(true) as sim, Rig.open(wrong, lockstep=True) as rig:
         enabled: list = []
@@ -177,8 +180,9 @@ def test_jog_catches_a_wrong_direction_or_gear_ratio(tmp_path, protocol, case):
         res = jog(rig, "shoulder", 5.0)
     assert res.fault is None and res.positive_motion is True, res.text()
     assert any(e[0] for e in enabled) and not any(e[1] for e in enabled)        # the elbow never enabled
-    assert 0 < res.max_torque <= res.torque_limit == 40.0
-    cfg = load_section("robot", wrong).joints[0].driver
+    shoulder = load_section("robot", wrong).joints[0]
+    assert 0 < res.max_torque <= res.torque_limit == pytest.approx(0.2 * shoulder.limits.torque)  # a fifth of it
+    cfg = shoulder.driver
     if case == "right":
         assert res.ok and res.fixes == [] and res.sign == 1 and abs(res.ratio - 1) < 0.05, res.text()
     elif case == "direction":
@@ -285,3 +289,13 @@ def test_identify_refuses_what_is_not_low_amplitude(tmp_path):
     with true_robot(path), Rig.open(path, lockstep=True) as rig:
         with pytest.raises(BringupRefused, match="at most half the joint's torque limit"):
             identify(rig, amplitude=150.0)
+
+
+def test_a_hold_does_not_trust_a_torque_driven_observer_on_an_unchecked_drive():
+    kalman = {"tde_delay": 1, "method": "kalman", "kalman": {"bandwidth_hz": 70.0, "torque_input": True}}
+    held = hold_estimation(kalman)
+    assert held["method"] == "filters" and held["tde_delay"] == 1 and held["velocity_filter"]["cutoff_hz"] > 0
+    no_input = {"method": "kalman", "kalman": {"torque_input": False}}
+    assert hold_estimation(no_input) is no_input                       # the run's own, where it assumes no torque
+    filters = load_section("controller", CONFIGS / "controllers" / "pid_nftsm_robot_filters.yaml", 2)
+    assert hold_estimation(to_plain(filters.estimation)) == to_plain(filters.estimation)

@@ -4,6 +4,7 @@ any robot (lockstep)."""
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import numpy as np
@@ -109,6 +110,7 @@ def _swap_in_a_thread(d: Daemon, L, **kw) -> dict:
 def test_a_swap_by_name_refuses_a_study_controller_unless_forced(launched, caplog, monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))          # no user folder of the machine's
     monkeypatch.delenv(catalog.ENV, raising=False)
+    caplog.set_level(logging.ERROR, logger="cdr_rt")      # another test in this worker may have silenced it
     L = started(launched)
     for _ in range(100):
         L.loop.cycle()

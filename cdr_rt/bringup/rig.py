@@ -229,6 +229,17 @@ class MotionLog:
         return q, tau, valid
 
 
+
+def hold_estimation(est: dict[str, Any]) -> dict[str, Any]:
+    """The estimation for a bring-up hold: the run's, unless its observer takes the applied torque as its
+    model's input. Bring-up checks a drive whose direction or gear may be wrong, and such an observer
+    would then fit the motion to a torque of the wrong sign or size; the filters (backward differences,
+    low-passed) assume nothing of the torque."""
+    if est.get("method") == "kalman" and (est.get("kalman") or {}).get("torque_input"):
+        return {"tde_delay": est.get("tde_delay", 1), "method": "filters",
+                "velocity_filter": {"order": 2, "cutoff_hz": 70.0}, "nhat_filter": {"order": 1, "cutoff_hz": 50.0}}
+    return est
+
 class Rig:
     """A robot opened for bring-up (see the module doc). Use as a context manager."""
 
@@ -315,7 +326,7 @@ class Rig:
                 plain["mbar"] = list(c.gains.mbar)
         plain.update(gains or {})
         ctx = Ctx("<bring-up hold controller>", {}, (), "", self.run.n_joints)
-        cfg = build_controller({"type": kind, "gains": plain, "estimation": to_plain(c.estimation),
+        cfg = build_controller({"type": kind, "gains": plain, "estimation": hold_estimation(to_plain(c.estimation)),
                                 "bumpless_time": c.bumpless_time}, ctx)
         ctx.raise_if_any()
         return cfg

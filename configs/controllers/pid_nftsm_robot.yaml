@@ -1,7 +1,7 @@
 purpose: robot
-# The proposed control with the paper's gains, plus the estimation filters a real robot needs:
-# encoder quantisation and wall-clock jitter make the raw second difference unusable for TDE
-# (measured: the unfiltered law faults within a second in real time on this machine).
+# The default: the proposed control (Wang et al. 2021, eqs 6-19) with the paper's gains except eta,
+# and the estimation a real encoder and the bus's delays need (below): a 17-bit encoder and jitter make
+# the raw second difference unusable for TDE (docs/accuracy.md measures each step).
 type: pid_nftsm
 gains:
   # eta1, eta2 (eq 6) tuned on the CAN-loop pipeline of the shipped robots (docs/accuracy.md): the

@@ -1,3 +1,4 @@
+purpose: robot
 # The proposed control on the robot with the estimation of the paper's form instead of the Kalman filter of
 # pid_nftsm_robot.yaml: backward differences with a low-pass on the velocity and on Nhat as a whole, the
 # law fed the sample's state (a prediction from the filters' lagged velocity costs more than it buys back:
