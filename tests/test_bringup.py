@@ -27,9 +27,9 @@ from cdr_rt.study import with_overrides
 from drivers.base import Units
 
 from bringup_helpers import degrees, robot_file, run_file, true_robot, variant
-from helpers import CONFIGS
 from drives_helpers import TwinHost
 from drives_helpers import robot as shipped_robot
+from helpers import CONFIGS
 
 
 def _frames(sim) -> list:
