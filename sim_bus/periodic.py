@@ -12,8 +12,9 @@ sends them on a kernel timer, whatever the calling thread does.
 
 `SimPeriodicTask` runs in the robot's world (this process); `ProcessPeriodicTask` wraps a task
 run by a robot in its own process (`sim_bus.proc`), where the frames are copied across the pipe
-when the task starts: there `modify_data` restarts the task with the new frames (one period's
-phase is lost, as canopen's own fallback does), and an in-place edit is not seen.
+when the task starts and each frame is echoed back as it goes out: there `modify_data` sends the
+new frames across (their instants kept), and an in-place edit is not seen (call `modify_data`, as
+canopen's `PeriodicMessageTask.update` does when the bytes differ).
 """
 
 from __future__ import annotations
@@ -96,11 +97,14 @@ class SimPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTaskABC,
 
 class ProcessPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTaskABC, RestartableCyclicTaskABC):
     """The same contract for a robot in its own process (sim_bus.proc.SimProcess): the child sends
-    the frames on its clock; a change of frames is a restart (see the module's docstring)."""
+    the frames on its clock and echoes each one back (the parent's other endpoints and `on_sent`,
+    the CAN log, see it); `modify_data` sends the new frames, their instants kept. An in-place edit
+    is not seen across the pipe (see the module's docstring)."""
 
     def __init__(self, bus: SimBus, messages: Messages, period: float, autostart: bool = True):
         super().__init__(messages, period, None)
         self.bus = bus
+        self.on_sent: list[Callable[[can.Message], None]] = []
         self._task: Any = None
         if autostart:
             self.start()
@@ -113,9 +117,14 @@ class ProcessPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTask
     def start_time(self) -> float | None:
         return None if self._task is None else self._task.start_time
 
+    def _sent(self, msg: can.Message) -> None:
+        for fn in self.on_sent:
+            fn(msg)
+
     def start(self) -> None:
         if self._task is None:
             self._task = self.bus.robot.send_periodic(self.bus.channel, list(self.messages), self.period, self.bus)
+            self._task.on_sent = self._sent
 
     def stop(self) -> None:
         if self._task is not None:
@@ -125,8 +134,7 @@ class ProcessPeriodicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTask
     def modify_data(self, messages: Messages) -> None:
         super().modify_data(messages)
         if self._task is not None:
-            self.stop()
-            self.start()
+            self._task.modify(list(self.messages))
 
 
 __all__ = ["ProcessPeriodicTask", "SimPeriodicTask"]

@@ -12,6 +12,7 @@ import multiprocessing as mp
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 import can
 
@@ -19,6 +20,11 @@ from .world import PeriodicFrames, SimRobot
 
 REC = struct.Struct("<dIBB?8s")      # timestamp, arbitration id, channel index, dlc, extended, data
 PERIODIC = struct.Struct("<IBddI")   # task id, channel index, period, start (time.monotonic), frame count
+TASK = struct.Struct("<I")           # a task id
+MODIFY = struct.Struct("<II")        # task id, frame count
+# Messages on the pipe: a burst of frames (a multiple of REC.size), or one tagged by its first byte
+# and sized so that it is never such a multiple: P (start a periodic task), U (its new frames),
+# X (stop it), E (child -> parent: a frame a task sent). REC.size is 23; the tagged headers are 5, 9 or 26 bytes.
 
 
 def pack(msg: can.Message, ch: int) -> bytes:
@@ -40,21 +46,29 @@ class _Outbox:
         self.conn = conn
         self.lock = threading.Lock()
         self.records: list[bytes] = []
+        self.echoes: list[bytes] = []     # frames the parent's periodic tasks sent here (the SYNC)
 
     def add(self, record: bytes) -> None:
         with self.lock:
             self.records.append(record)
 
+    def echo(self, task_id: int, record: bytes) -> None:
+        """A frame of a parent's periodic task as it went on the bus: the parent's other endpoints
+        and the task's observers (the CAN log) see it, as in one process."""
+        with self.lock:
+            self.echoes.append(b"E" + TASK.pack(task_id) + record)
+
     def flush(self) -> None:
         with self.lock:
-            if not self.records:
-                return
-            payload = b"".join(self.records)
+            # the SYNC first: the TPDOs it triggered in this burst come after it
+            payloads = self.echoes + ([b"".join(self.records)] if self.records else [])
             self.records.clear()
+            self.echoes.clear()
+        for payload in payloads:
             try:
                 self.conn.send_bytes(payload)
             except (OSError, EOFError):
-                pass
+                return
 
 
 class _PipeEndpoint:
@@ -97,8 +111,16 @@ def _child(conn, robot_cfg, case_cfg, period: float, channels: list[str]) -> Non
                 tid, i, period, start, count = PERIODIC.unpack_from(b, 1)
                 msgs = [unpack(b[1 + PERIODIC.size + k * REC.size:1 + PERIODIC.size + (k + 1) * REC.size])[1]
                         for k in range(count)]
-                tasks[tid] = sim.send_periodic(channels[i], msgs, period, eps[i],
-                                               start=start - sim.host_time(0.0))
+                task = sim.send_periodic(channels[i], msgs, period, eps[i], start=start - sim.host_time(0.0))
+                task.on_sent = lambda m, tid=tid, i=i: outbox.echo(tid, pack(m, i))
+                tasks[tid] = task
+                continue
+            if b[:1] == b"U":           # new frames for a task, its instants kept (modify_data)
+                tid, count = MODIFY.unpack_from(b, 1)
+                task = tasks.get(tid)
+                if task is not None:
+                    task.msgs = [unpack(b[1 + MODIFY.size + k * REC.size:1 + MODIFY.size + (k + 1) * REC.size])[1]
+                                 for k in range(count)]
                 continue
             if b[:1] == b"X":
                 task = tasks.pop(struct.unpack_from("<I", b, 1)[0], None)
@@ -135,6 +157,7 @@ class SimProcess:
             SimProcess._by_channel[ch] = self
         self.realtime = True
         self._next_task = 0
+        self.tasks: dict[int, ProcessPeriodic] = {}
 
     def _read(self) -> None:
         while not self._stop.is_set():
@@ -144,6 +167,16 @@ class SimProcess:
                 b = self.conn.recv_bytes()
             except (EOFError, OSError):
                 break
+            if len(b) % REC.size and b[:1] == b"E":                 # a frame one of our tasks sent
+                (tid,) = TASK.unpack_from(b, 1)
+                i, msg = unpack(b[1 + TASK.size:1 + TASK.size + REC.size])
+                task = self.tasks.get(tid)
+                for ep in self.endpoints[i]:
+                    if task is None or ep is not task.sender:
+                        ep._push(msg)
+                if task is not None and task.on_sent is not None:
+                    task.on_sent(msg)
+                continue
             for off in range(0, len(b) - REC.size + 1, REC.size):     # a burst of records
                 i, msg = unpack(b[off:off + REC.size])
                 for ep in self.endpoints[i]:
@@ -184,14 +217,27 @@ class SimProcess:
         start = time.monotonic() + 0.002
         payload = b"P" + PERIODIC.pack(self._next_task, i, period, start, len(msgs)) + b"".join(
             pack(m, i) for m in msgs)
+        task = ProcessPeriodic(self, self._next_task, msgs, period, start, sender, channel)
+        self.tasks[task.task_id] = task
         with self.lock:
             self.conn.send_bytes(payload)
-        return ProcessPeriodic(self, self._next_task, msgs, period, start)
+        return task
 
-    def stop_periodic(self, task_id: int) -> None:
+    def modify_periodic(self, task_id: int, msgs: list[can.Message]) -> None:
+        """The task's frames from its next instant on, its instants kept."""
+        i = self.channels.index(self.tasks[task_id].channel) if task_id in self.tasks else 0
+        payload = b"U" + MODIFY.pack(task_id, len(msgs)) + b"".join(pack(m, i) for m in msgs)
         try:
             with self.lock:
-                self.conn.send_bytes(b"X" + struct.pack("<I", task_id))
+                self.conn.send_bytes(payload)
+        except (OSError, EOFError):
+            pass
+
+    def stop_periodic(self, task_id: int) -> None:
+        self.tasks.pop(task_id, None)
+        try:
+            with self.lock:
+                self.conn.send_bytes(b"X" + TASK.pack(task_id))
         except (OSError, EOFError):
             pass
 
@@ -216,9 +262,15 @@ class SimProcess:
 class ProcessPeriodic:
     """The parent's handle on a periodic transmit running in the robot's process."""
 
-    def __init__(self, proc: SimProcess, task_id: int, msgs, period: float, start: float):
+    def __init__(self, proc: SimProcess, task_id: int, msgs, period: float, start: float, sender, channel: str = ""):
         self.proc, self.task_id, self.messages, self.period = proc, task_id, msgs, period
         self.start_time = start              # time.monotonic of the first frame
+        self.sender, self.channel = sender, channel
+        self.on_sent: Callable[[can.Message], None] | None = None     # each frame as it went on the bus
+
+    def modify(self, msgs: list[can.Message]) -> None:
+        self.messages = msgs
+        self.proc.modify_periodic(self.task_id, msgs)
 
     def stop(self) -> None:
         self.proc.stop_periodic(self.task_id)

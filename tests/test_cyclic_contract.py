@@ -11,6 +11,7 @@ moving their instants, a message edited in place is what is sent, `duration`, `s
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Iterator
@@ -22,11 +23,12 @@ import pytest
 from can.broadcastmanager import ModifiableCyclicTaskABC, RestartableCyclicTaskABC
 
 from cdr_rt.config import load_run
+from cdr_rt.launch import launch
 from drivers.cyclic import SocketcandCyclicTask
 from sim_bus.socketcand import SocketcandServer
 from sim_bus.world import SimRobot
 
-from helpers import CONFIGS
+from helpers import CONFIGS, lockstep_run
 
 CHANNEL = "paper-2dof"
 # ids no drive of the robot acts on or sends (its drives are CiA 402 nodes 1 and 2)
@@ -242,3 +244,45 @@ def test_a_bcm_job_updated_keeps_its_timer(transport):
     assert bytes(after[-1].data) == b"\x02"
     # stamped by the server at the job's instants: one period apart across the update
     assert max(abs((y - x) - 0.005) for x, y in zip(stamps, stamps[1:])) < 3e-6
+
+
+@pytest.mark.realtime
+def test_a_robot_in_its_own_process_keeps_the_contract_and_echoes_its_periodic_frames():
+    """`process: true`: the child sends a parent's periodic frames on its clock; the parent's other
+    endpoints and the task's observers see each one, and modify_data keeps the task's instants."""
+    run = lockstep_run("cia402", **{"loop.clock": "realtime"})
+    b = run.robot.buses["sim0"]
+    run = dataclasses.replace(run, robot=dataclasses.replace(
+        run.robot, buses={"sim0": dataclasses.replace(b, channel="proc-contract", options={"process": True})}))
+    L = launch(run)
+    tx = can.Bus(interface="cdr_sim", channel="proc-contract")
+    rx = can.Bus(interface="cdr_sim", channel="proc-contract", can_filters=[{"can_id": 0x123, "can_mask": 0x7FF}])
+    try:
+        assert type(L.sims[0]).__name__ == "SimProcess"
+        task = tx.send_periodic(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False), 0.01)
+        assert isinstance(task, ModifiableCyclicTaskABC)
+        seen: list[can.Message] = []
+        task.on_sent.append(seen.append)
+        got: list[can.Message] = []
+        deadline = time.monotonic() + 5.0
+        while len(got) < 10 and time.monotonic() < deadline:
+            m = rx.recv(0.1)
+            if m is not None:
+                got.append(m)
+        assert len(got) == 10 and all(bytes(m.data) == b"\x01" for m in got)
+        task.modify_data(can.Message(arbitration_id=0x123, data=b"\x02", is_extended_id=False))
+        while time.monotonic() < deadline and not (got and bytes(got[-1].data) == b"\x02" and len(got) > 14):
+            m = rx.recv(0.1)
+            if m is not None:
+                got.append(m)
+        task.stop()
+        new = [m for m in got if bytes(m.data) == b"\x02"]
+        assert len(new) >= 3, [bytes(m.data) for m in got]
+        # one grid through the change: every frame's instant a whole number of periods after the first
+        t0 = got[0].timestamp
+        assert all(abs((m.timestamp - t0) / 0.01 - round((m.timestamp - t0) / 0.01)) < 0.05 for m in got)
+        assert len(seen) >= len(got) - 1 and {bytes(m.data) for m in seen} >= {b"\x01", b"\x02"}
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+        L.close()
