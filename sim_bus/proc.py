@@ -111,21 +111,21 @@ def _child(conn, robot_cfg, case_cfg, period: float, channels: list[str]) -> Non
                 tid, i, period, start, count = PERIODIC.unpack_from(b, 1)
                 msgs = [unpack(b[1 + PERIODIC.size + k * REC.size:1 + PERIODIC.size + (k + 1) * REC.size])[1]
                         for k in range(count)]
-                task = sim.send_periodic(channels[i], msgs, period, eps[i], start=start - sim.host_time(0.0))
-                task.on_sent = lambda m, tid=tid, i=i: outbox.echo(tid, pack(m, i))
-                tasks[tid] = task
+                started = sim.send_periodic(channels[i], msgs, period, eps[i], start=start - sim.host_time(0.0))
+                started.on_sent = lambda m, tid=tid, i=i: outbox.echo(tid, pack(m, i))
+                tasks[tid] = started
                 continue
             if b[:1] == b"U":           # new frames for a task, its instants kept (modify_data)
                 tid, count = MODIFY.unpack_from(b, 1)
-                task = tasks.get(tid)
-                if task is not None:
-                    task.msgs = [unpack(b[1 + MODIFY.size + k * REC.size:1 + MODIFY.size + (k + 1) * REC.size])[1]
+                running = tasks.get(tid)
+                if running is not None:
+                    running.msgs = [unpack(b[1 + MODIFY.size + k * REC.size:1 + MODIFY.size + (k + 1) * REC.size])[1]
                                  for k in range(count)]
                 continue
             if b[:1] == b"X":
-                task = tasks.pop(struct.unpack_from("<I", b, 1)[0], None)
-                if task is not None:
-                    task.stop()
+                stopped = tasks.pop(TASK.unpack_from(b, 1)[0], None)
+                if stopped is not None:
+                    stopped.stop()
     except (EOFError, OSError):
         pass
     finally:
