@@ -42,25 +42,38 @@ def _print(args: argparse.Namespace, reply: dict, sock: str, what: str) -> None:
         raise CliError(f"{what} refused by the daemon: {reply.get('error', 'no reason given')}", 1)
 
 
-def _wait(args: argparse.Namespace, reply: dict) -> None:
-    """Poll the daemon's status until every joint moved is within --tolerance of its target."""
-    index = {n: i for i, n in enumerate(reply.get("joints") or [])}
-    targets = {index[n]: v for n, v in (reply.get("target_deg") or {}).items() if n in index}
+def _poll(args: argparse.Namespace, doing: str, reached, timed_out: str) -> None:
+    """Poll the daemon's status every 0.1 s until `reached(status)` returns the line to print; a fault
+    ends the wait, and so does --wait's deadline."""
     deadline = time.monotonic() + args.wait
     while True:
         st, _ = _ask(args, {"cmd": "status"})
         if st.get("fault"):
-            raise CliError(f"the robot faulted while moving: {st['fault'].get('cause')}", 1)
+            raise CliError(f"the robot faulted while {doing}: {st['fault'].get('cause')}", 1)
+        line = reached(st)
+        if line:
+            if not args.json:
+                print(line)
+            return
+        if time.monotonic() > deadline:
+            raise CliError(timed_out, 1)
+        time.sleep(0.1)
+
+
+def _wait(args: argparse.Namespace, reply: dict) -> None:
+    """Wait until every joint moved is within --tolerance of its target."""
+    index = {n: i for i, n in enumerate(reply.get("joints") or [])}
+    targets = {index[n]: v for n, v in (reply.get("target_deg") or {}).items() if n in index}
+
+    def reached(st: dict) -> str | None:
         q = st.get("q_deg")
         if isinstance(q, list) and targets:
             err = max(abs(q[i] - v) for i, v in targets.items())
             if err <= args.tolerance:
-                if not args.json:
-                    print(f"reached: within {err:.3f} deg of the target")
-                return
-        if time.monotonic() > deadline:
-            raise CliError(f"not within {args.tolerance} deg of the target after {args.wait} s", 1)
-        time.sleep(0.1)
+                return f"reached: within {err:.3f} deg of the target"
+        return None
+
+    _poll(args, "moving", reached, f"not within {args.tolerance} deg of the target after {args.wait} s")
 
 
 def move(args: argparse.Namespace) -> int:
@@ -92,14 +105,11 @@ def follow(args: argparse.Namespace) -> int:
 
 
 def _wait_trajectory(args: argparse.Namespace, reply: dict) -> None:
-    """Poll the daemon's status until the trajectory has run to its end and every joint is within
-    --tolerance of the reference; a fault, or another command taking over the reference, ends the wait."""
-    deadline = time.monotonic() + args.wait
+    """Wait until the trajectory has run to its end and every joint is within --tolerance of the
+    reference; a fault, or another command taking over the reference, ends the wait."""
     file = reply.get("file")
-    while True:
-        st, _ = _ask(args, {"cmd": "status"})
-        if st.get("fault"):
-            raise CliError(f"the robot faulted while following: {st['fault'].get('cause')}", 1)
+
+    def reached(st: dict) -> str | None:
         ref = st.get("reference") or {}
         if ref.get("source") != "trajectory" or (file and ref.get("file") != file):
             raise CliError(f"the trajectory was replaced before its end (the reference is now "
@@ -108,12 +118,11 @@ def _wait_trajectory(args: argparse.Namespace, reply: dict) -> None:
         if ref.get("done") and isinstance(e, list) and e:
             err = max(abs(x) for x in e)
             if err <= args.tolerance:
-                if not args.json:
-                    print(f"follow: done, within {err:.3f} deg of the last waypoint")
-                return
-        if time.monotonic() > deadline:
-            raise CliError(f"the trajectory had not ended within {args.tolerance} deg after {args.wait} s", 1)
-        time.sleep(0.1)
+                return f"follow: done, within {err:.3f} deg of the last waypoint"
+        return None
+
+    _poll(args, "following", reached,
+          f"the trajectory had not ended within {args.tolerance} deg after {args.wait} s")
 
 
 def _socket_args(p: argparse.ArgumentParser) -> None:
