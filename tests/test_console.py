@@ -121,6 +121,14 @@ def test_follow_wait_until_the_trajectory_ends(fake_daemon, tmp_path, capsys):
         "source": "trajectory", "file": str(traj), "done": next(polls, True)}}
     assert main(["follow", str(traj), "--wait", "5", "--socket", sock]) == 0
     assert "follow: done, within 0.010 deg" in capsys.readouterr().out
+    # a status snapshot taken before the cycle the trajectory was applied at still shows the case: wait on
+    replies["trajectory"] = {**replies["trajectory"], "cycle": 100}
+    states = iter([{"source": "case case1"}, {"source": "trajectory", "file": str(traj), "done": True}])
+    replies["status"] = lambda req: {"ok": True, "cycle": 99, "e_deg": [0.0, 0.0], "fault": None,
+                                     "reference": next(states, {"source": "trajectory", "file": str(traj),
+                                                                "done": True})}
+    assert main(["follow", str(traj), "--wait", "5", "--socket", sock]) == 0
+    capsys.readouterr()
     replies["status"] = {"ok": True, "e_deg": [0.0, 0.0], "fault": None, "reference": {"source": "setpoint"}}
     assert main(["follow", str(traj), "--wait", "5", "--socket", sock]) == 1
     assert "replaced before its end" in capsys.readouterr().err

@@ -108,10 +108,13 @@ def _wait_trajectory(args: argparse.Namespace, reply: dict) -> None:
     """Wait until the trajectory has run to its end and every joint is within --tolerance of the
     reference; a fault, or another command taking over the reference, ends the wait."""
     file = reply.get("file")
+    applied = reply.get("cycle")        # the cycle it was applied at: the status may be a snapshot before it
 
     def reached(st: dict) -> str | None:
         ref = st.get("reference") or {}
         if ref.get("source") != "trajectory" or (file and ref.get("file") != file):
+            if applied is not None and isinstance(st.get("cycle"), int) and st["cycle"] <= applied:
+                return None
             raise CliError(f"the trajectory was replaced before its end (the reference is now "
                            f"{ref.get('source', '?')})", 1)
         e = st.get("e_deg")
