@@ -158,7 +158,8 @@ class LiveView:
         self.ctx = fg.Context()
         self.commands = commands
         self.subscribers = _Subscribers(self)
-        self.calls: list[tuple[str, dict, dict]] = []     # (service, request, reply): what clients asked
+        # (service, request, reply): what clients asked, the newest 100 (a daemon runs for months)
+        self.calls: collections.deque[tuple[str, dict, dict]] = collections.deque(maxlen=100)
         self._gains_seen: dict | None = None
         self._next_gains_check = 0.0
         hint_handshakes()

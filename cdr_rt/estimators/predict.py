@@ -77,7 +77,7 @@ class LawInputs:
                  now: float = 0.0) -> tuple[np.ndarray, Reference]:
         if not self.active:
             return q, ref
-        h = self.horizon(q if stamp is None else stamp, now) if self.on_arrival else self.lead
+        h = self.lead if stamp is None else self.horizon(stamp, now)
         if getattr(est, "METHOD", "filters") == "filters":         # carries nothing: all of h from the sample
             return predict_position(q, qd, qdd, h), lead_reference(ref, h)
         delay = est.torque_delay
