@@ -97,6 +97,10 @@ class Feedback:
     position: float = math.nan      # rad
     velocity: float = math.nan      # rad/s (nan if the protocol does not report it)
     torque: float = math.nan        # N m at the joint (nan if not reported)
+    # the motor encoder at the joint side (motor angle / gear, through direction and zero_offset)
+    # where the drive reports it besides (or as) the position; it differs from the joint's
+    # position by the transmission's deflection (a cable's tau / KP); nan if not reported
+    motor_position: float = math.nan
     stamp: float = -math.inf        # clock time of the newest position frame
     sample_time: float = -math.inf  # the frame's own timestamp (bus receive time), for differentiation
     frames: int = 0                 # position frames received

@@ -2,8 +2,16 @@
 
 Cyclic exchange, paced by SYNC: RPDO1 (0x200+id) = controlword u16 + target torque
 0x6071 i16 (per-mille of rated torque 0x6076), applied by the drive at the next SYNC;
-TPDO1 (0x180+id) = statusword u16 + position actual 0x6064 i32 + torque actual 0x6077
+TPDO1 (0x180+id) = statusword u16 + the joint's position i32 + torque actual 0x6077
 i16, sent on each SYNC; TPDO2 (0x280+id) = velocity actual 0x606C i32 if mapped.
+
+Two encoders: the joint's position is position actual 0x6064 (the motor encoder, before the
+transmission) or, with `cia402.position_source: joint_encoder`, the additional position actual
+value 0x60E4:1 (an encoder after it, on the joint), both in 0x6064's increments (0x608F per motor
+turn). A motor-encoder position is the joint's only up to the transmission's deflection (a
+cable's tau / KP: 10 N m on 2e4 N m/rad is 0.03 deg). With `other_encoder_mapped` the other one
+is TPDO3 (0x380+id, i32) on every SYNC; `Feedback.motor_position` carries the motor encoder at the
+joint side whenever it is reported (TPDO1 or TPDO3).
 Bring-up (SDO, NMT, the 402 state machine of drivers.cia402_states) runs outside the cycle,
 in `Cia402Driver.configure` driven by drivers.session. Drive-side timeouts written at
 bring-up: RPDO deadline monitoring (event timer 0x1400:5, EMCY 0x8250) and the heartbeat
@@ -13,8 +21,9 @@ Bring-up tools (outside the cycle, on the session's link): `home_here` sets the 
 to 0 at the present pose by homing mode 6 with method 37 (35 on DSP 402 v2 drives), "homing on
 the current position", driven by SDO writes of the controlword (CiA 402-2 homing mode:
 controlword bit 4 starts it, statusword bit 12 "homing attained" with bit 10 "target reached"
-ends it, bit 13 is a homing error); `read_position` reads position actual 0x6064 by SDO (it needs
-no PDOs, so it works in PRE-OPERATIONAL); `reset_errors` is the fault reset (rising edge of
+ends it, bit 13 is a homing error; the drive zeroes both encoders there); `read_position` reads the
+joint's position object (0x6064 or 0x60E4:1) by SDO (it needs no PDOs, so it works in
+PRE-OPERATIONAL), `read_encoders` both; `reset_errors` is the fault reset (rising edge of
 controlword bit 7) by SDO.
 """
 
@@ -33,7 +42,7 @@ from .cia402_states import SW_STATES, sw_state  # noqa: F401  (re-exported: the 
 
 # ---------------------------------------------------------------- COB-IDs and objects
 NMT, SYNC_ID = 0x000, 0x080
-EMCY_BASE, TPDO1, TPDO2, RPDO1, RPDO2 = 0x080, 0x180, 0x280, 0x200, 0x300
+EMCY_BASE, TPDO1, TPDO2, TPDO3, RPDO1, RPDO2 = 0x080, 0x180, 0x280, 0x380, 0x200, 0x300
 SDO_TX, SDO_RX, HEARTBEAT = 0x580, 0x600, 0x700
 
 NMT_START, NMT_STOP, NMT_PREOP, NMT_RESET_NODE, NMT_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
@@ -46,6 +55,8 @@ HOMING_CURRENT_POSITION = (37, 35)        # CiA 402-2 method 37; 35 is its numbe
 CW_HOMING_START = 0x10                    # controlword bit 4 in homing mode: homing operation start
 SW_TARGET_REACHED, SW_HOMING_ATTAINED, SW_HOMING_ERROR = 0x0400, 0x1000, 0x2000   # statusword bits 10, 12, 13
 MASTER_OPERATIONAL = 0x05                 # the state byte of the master's own heartbeat
+# the encoders a drive reports: position actual (the motor's), additional position actual value 1 (the joint's)
+ENCODER_OBJECTS = {"motor_encoder": (0x6064, 0), "joint_encoder": (0x60E4, 1)}
 # 0x6007 abort connection option code: what the drive does on a communication error
 # (heartbeat or RPDO timeout) while it produces torque (CiA 402 6.5.1)
 COMM_ERROR_REACTIONS = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
@@ -105,6 +116,11 @@ def decode_tpdo1(data: bytes) -> tuple[int, int, int]:
     if len(data) != 8:
         raise ProtocolError(f"TPDO1 must be 8 bytes, got {len(data)}")
     return struct.unpack("<Hih", data)
+
+
+def _mapping(obj: tuple[int, int], bits: int) -> int:
+    """A PDO mapping entry (CiA 301): index << 16 | sub << 8 | length in bits."""
+    return obj[0] << 16 | obj[1] << 8 | bits
 
 
 def encode_emcy(code: int, register: int, vendor: bytes = b"\0" * 5) -> bytes:
@@ -195,10 +211,16 @@ class Cia402Driver(Driver):
         self.rated = o.rated_torque
         self.rad_per_count = 2 * math.pi / o.counts_per_rev
         self.vel_mapped = o.velocity_mapped
+        self.position_object = ENCODER_OBJECTS[o.position_source]
+        self.other_mapped = o.other_encoder_mapped
+        self.other_object = next(v for k, v in ENCODER_OBJECTS.items() if k != o.position_source)
+        self.position_is_motor = o.position_source == "motor_encoder"
         self.vel_scale = (2 * math.pi / 60.0) / o.velocity_units_per_rpm  # vendor units -> rad/s (motor)
         self.hb_timeout = 3.0 * o.heartbeat_ms / 1000.0
         n = self.node_id
         self.ids = {TPDO1 + n, TPDO2 + n, EMCY_BASE + n, HEARTBEAT + n, SDO_TX + n}
+        if self.other_mapped:
+            self.ids.add(TPDO3 + n)
         self.statusword = 0
         self.state = states.UNKNOWN
         self.nmt_state = "UNKNOWN"
@@ -226,6 +248,8 @@ class Cia402Driver(Driver):
                 self._status(sw)
                 fb = self.feedback
                 fb.position = self.units.joint_angle(pos * self.rad_per_count)
+                if self.position_is_motor:
+                    fb.motor_position = fb.position
                 fb.torque = self.units.joint_torque(trq / 1000.0 * self.rated)
                 fb.stamp = now
                 fb.sample_time = msg.timestamp or now
@@ -235,6 +259,12 @@ class Cia402Driver(Driver):
                     raise ProtocolError(f"TPDO2 must be 4 bytes, got {len(data)}")
                 (vel,) = struct.unpack("<i", data)
                 self.feedback.velocity = self.units.joint_velocity(vel * self.vel_scale)
+            elif cob == TPDO3 and self.other_mapped:
+                if len(data) != 4:
+                    raise ProtocolError(f"TPDO3 must be 4 bytes, got {len(data)}")
+                (other,) = struct.unpack("<i", data)
+                if not self.position_is_motor:        # the joint's position is TPDO1's; this is the motor's
+                    self.feedback.motor_position = self.units.joint_angle(other * self.rad_per_count)
             elif cob == EMCY_BASE:
                 if len(data) != 8:
                     raise ProtocolError(f"EMCY must be 8 bytes, got {len(data)}")
@@ -296,6 +326,8 @@ class Cia402Driver(Driver):
         out = [4, 8]  # RPDO1 out, TPDO1 in (the bus adds one SYNC per cycle: needs_sync)
         if self.vel_mapped:
             out.append(4)
+        if self.other_mapped:
+            out.append(4)
         return out
 
     # ---------------------------------------------------------------- lifecycle
@@ -325,7 +357,14 @@ class Cia402Driver(Driver):
                                f"says {self.rated * 1000:g} mN m (driver.cia402.rated_torque)")
         self.check_max_torque(self.sdo(link, 0x6072, 0))
         for index, sub, value, size in self.configuration():
-            self.sdo(link, index, sub, value, size)
+            try:
+                self.sdo(link, index, sub, value, size)
+            except BringupError as exc:
+                if index in (0x1A00, 0x1A02) and value >> 16 == 0x60E4:
+                    raise BringupError(f"{exc}: the drive has no additional position actual value 0x60E4:1 (a "
+                                       f"joint encoder input) to map; set driver.cia402.position_source: "
+                                       f"motor_encoder and other_encoder_mapped: false for this joint") from None
+                raise
         mode = self.sdo(link, 0x6061, 0)
         if mode != MODE_CST:
             raise BringupError(f"{self.joint}: drive did not switch to CST (0x6061 = {mode})")
@@ -382,8 +421,24 @@ class Cia402Driver(Driver):
 
     # ---------------------------------------------------------------- bring-up tools (outside the cycle)
     def read_position(self, link: Link) -> float:
-        """The joint angle [rad] from position actual 0x6064 read by SDO (no PDOs needed)."""
-        counts = self.sdo(link, 0x6064, 0)
+        """The joint angle [rad] from the joint's position object (position_source: 0x6064 or
+        0x60E4:1) read by SDO (no PDOs needed)."""
+        return self._read_encoder(link, self.position_object)
+
+    def read_encoders(self, link: Link) -> tuple[float | None, float]:
+        """(joint encoder, motor encoder) as joint angles [rad], read by SDO; the joint encoder is None
+        where the drive has none (position_source: motor_encoder and no 0x60E4:1 answers)."""
+        motor = self._read_encoder(link, ENCODER_OBJECTS["motor_encoder"])
+        try:
+            joint: float | None = self._read_encoder(link, ENCODER_OBJECTS["joint_encoder"])
+        except BringupError:
+            if not self.position_is_motor:
+                raise
+            joint = None
+        return joint, motor
+
+    def _read_encoder(self, link: Link, obj: tuple[int, int]) -> float:
+        counts = self.sdo(link, *obj)
         assert counts is not None
         counts = counts - (1 << 32) if counts >= 1 << 31 else counts        # INTEGER32
         return self.units.joint_angle(counts * self.rad_per_count)
@@ -409,7 +464,8 @@ class Cia402Driver(Driver):
         return "none" if not code else f"error code 0x{code:04X} ({emcy_reason(code)}) kept after the reset"
 
     def home_here(self, link: Link, home_offset: int = 0) -> str:
-        """Homing on the current position: afterwards position actual reads -home_offset here.
+        """Homing on the current position: afterwards the joint's position object reads -home_offset
+        here (a drive with a joint encoder homes both: see the zero tool for what that means).
 
         Pre-operational (no PDOs, no RPDO deadline), the power state machine by SDO writes of the
         controlword, mode 6, method 37 or else 35, bit 4 to start, statusword bit 12 to finish; the
@@ -476,13 +532,17 @@ class Cia402Driver(Driver):
         if o.rpdo_timeout_ms:
             cfg += [(0x1400, 5, o.rpdo_timeout_ms, 2)]
         cfg += [(0x1400, 1, RPDO1 + n, 4)]
-        # TPDO1: statusword + position actual + torque actual, on every SYNC
+        # TPDO1: statusword + the joint's position (0x6064 or 0x60E4:1) + torque actual, on every SYNC
         cfg += [(0x1800, 1, 0x80000000 | (TPDO1 + n), 4), (0x1A00, 0, 0, 1), (0x1A00, 1, 0x60410010, 4),
-                (0x1A00, 2, 0x60640020, 4), (0x1A00, 3, 0x60770010, 4), (0x1A00, 0, 3, 1), (0x1800, 2, 1, 1),
-                (0x1800, 1, TPDO1 + n, 4)]
+                (0x1A00, 2, _mapping(self.position_object, 32), 4), (0x1A00, 3, 0x60770010, 4), (0x1A00, 0, 3, 1),
+                (0x1800, 2, 1, 1), (0x1800, 1, TPDO1 + n, 4)]
         if self.vel_mapped:
             cfg += [(0x1801, 1, 0x80000000 | (TPDO2 + n), 4), (0x1A01, 0, 0, 1), (0x1A01, 1, 0x606C0020, 4),
                     (0x1A01, 0, 1, 1), (0x1801, 2, 1, 1), (0x1801, 1, TPDO2 + n, 4)]
+        if self.other_mapped:
+            cfg += [(0x1802, 1, 0x80000000 | (TPDO3 + n), 4), (0x1A02, 0, 0, 1),
+                    (0x1A02, 1, _mapping(self.other_object, 32), 4), (0x1A02, 0, 1, 1), (0x1802, 2, 1, 1),
+                    (0x1802, 1, TPDO3 + n, 4)]
         if o.heartbeat_consumer_ms:
             cfg += [(0x1016, 1, (o.master_node_id << 16) | o.heartbeat_consumer_ms, 4)]
         if o.rpdo_timeout_ms or o.heartbeat_consumer_ms:

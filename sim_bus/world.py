@@ -383,12 +383,16 @@ class SimRobot:
 
     # ------------------------------------------------------------ time
     def _sample_twins(self) -> None:
-        """The encoders' reading at the plant's present time (once per instant)."""
+        """The sensors' reading at the plant's present time (once per instant): the joint encoder
+        (the plant's sensor model) and the motor's angle before the cable (joint side; each drive
+        quantises it with its own motor encoder)."""
         if self._meas_t != self.t:
             self._meas = self.plant.measure()[0].copy()
             self._meas_t = self.t
-            for tw, q, qd in zip(self.twins, self._meas.tolist(), self.plant.qd[0].tolist(), strict=True):
-                tw.q, tw.qd = q, qd
+            p = self.plant
+            for tw, q, qd, phi, phid in zip(self.twins, self._meas.tolist(), p.qd[0].tolist(), p.phi[0].tolist(),
+                                            p.phid[0].tolist(), strict=True):
+                tw.sample(q, qd, phi, phid)
 
     def _own_timer(self, tw, period: float, t: float) -> None:
         """A drive's timer on its own crystal: at t, then every `period` of world time."""

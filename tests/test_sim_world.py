@@ -224,7 +224,8 @@ def test_the_pdo_fast_paths_saturate_as_the_general_path_does(enabled_arm6):
     tw = enabled_arm6.sims[0].twins[0]
     cfg = tw._sync_tpdos[0]
     assert cfg.packer is not None
-    pos = tw.od[(0x6064, 0)]
+    pos = cfg.mapped[1][0]               # TPDO1's position (0x60E4:1 on the shipped robots)
+    assert pos is tw.od[(0x60E4, 1)]
     saved = pos[0]
     try:
         for value in (12345, -(1 << 31), (1 << 31) - 1, 1 << 40, -(1 << 40)):

@@ -12,8 +12,19 @@ from ..schema import REQUIRED, in_range, nonneg, positive, spec
 @dataclass(frozen=True)
 class Cia402Options:
     rated_torque: float = spec(1.0, positive(), doc="0x6076 rated torque, motor side [N m]")
-    counts_per_rev: int = spec(4096, (lambda v: v > 0, "must be > 0"), doc="position increments per motor revolution")
-    velocity_mapped: bool = spec(False, doc="map 0x606C velocity actual into the TPDO")
+    counts_per_rev: int = spec(4096, (lambda v: v > 0, "must be > 0"),
+                               doc="position increments per motor revolution (0x608F); 0x6064 and 0x60E4:1 are "
+                                   "read in these increments")
+    position_source: Literal["motor_encoder", "joint_encoder"] = spec(
+        "motor_encoder", doc="which encoder is the joint's position (TPDO1, read_position, homing): motor_encoder = "
+                             "position actual 0x6064 (the motor's encoder, every CiA 402 drive has it; the joint's "
+                             "position only up to the cable's deflection tau/KP), joint_encoder = additional "
+                             "position actual value 0x60E4:1 (an encoder on the joint, after the cable, in 0x6064's "
+                             "increments: counts_per_rev x gear_ratio per joint turn; the drive must have one)")
+    other_encoder_mapped: bool = spec(False, doc="map the other encoder (0x6064 or 0x60E4:1) into TPDO3 (0x380 + node "
+                                                 "id) on every SYNC, for an observer that uses both; 4 bytes more per "
+                                                 "joint and cycle on the bus")
+    velocity_mapped: bool = spec(False, doc="map 0x606C velocity actual (the motor's) into the TPDO")
     velocity_units_per_rpm: float = spec(1.0, positive(), doc="0x606C units per motor rpm (vendor dependent)")
     heartbeat_ms: int = spec(100, (lambda v: v > 0, "must be > 0"), doc="producer heartbeat 0x1017 [ms]")
     rpdo_timeout_ms: int = spec(100, in_range(0, 0xFFFF, False, False),

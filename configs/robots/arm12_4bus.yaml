@@ -24,51 +24,51 @@ buses:
 joints:
   - name: j1
     bus: a
-    driver: {protocol: cia402, node_id: 1, gear_ratio: 10.0, cia402: {rated_torque: 18.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 1, gear_ratio: 10.0, cia402: {rated_torque: 18.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 180.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j2
     bus: a
-    driver: {protocol: cia402, node_id: 2, gear_ratio: 10.0, cia402: {rated_torque: 14.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 2, gear_ratio: 10.0, cia402: {rated_torque: 14.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 140.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j3
     bus: a
-    driver: {protocol: cia402, node_id: 3, gear_ratio: 10.0, cia402: {rated_torque: 11.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 3, gear_ratio: 10.0, cia402: {rated_torque: 11.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 110.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j4
     bus: b
-    driver: {protocol: cia402, node_id: 4, gear_ratio: 10.0, cia402: {rated_torque: 8.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 4, gear_ratio: 10.0, cia402: {rated_torque: 8.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 80.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j5
     bus: b
-    driver: {protocol: cia402, node_id: 5, gear_ratio: 10.0, cia402: {rated_torque: 6.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 5, gear_ratio: 10.0, cia402: {rated_torque: 6.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 60.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j6
     bus: b
-    driver: {protocol: cia402, node_id: 6, gear_ratio: 10.0, cia402: {rated_torque: 4.5, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 6, gear_ratio: 10.0, cia402: {rated_torque: 4.5, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 45.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j7
     bus: c
-    driver: {protocol: cia402, node_id: 7, gear_ratio: 10.0, cia402: {rated_torque: 3.2, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 7, gear_ratio: 10.0, cia402: {rated_torque: 3.2, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 32.0, position_min_deg: -105, position_max_deg: 105, tracking_error_deg: 20}
   - name: j8
     bus: c
-    driver: {protocol: cia402, node_id: 8, gear_ratio: 10.0, cia402: {rated_torque: 2.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 8, gear_ratio: 10.0, cia402: {rated_torque: 2.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 20.0, position_min_deg: -105, position_max_deg: 105, tracking_error_deg: 20}
   - name: j9
     bus: c
-    driver: {protocol: cia402, node_id: 9, gear_ratio: 10.0, cia402: {rated_torque: 1.2, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 9, gear_ratio: 10.0, cia402: {rated_torque: 1.2, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 12.0, position_min_deg: -105, position_max_deg: 105, tracking_error_deg: 20}
   - name: j10
     bus: d
-    driver: {protocol: cia402, node_id: 10, gear_ratio: 10.0, cia402: {rated_torque: 0.6, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 10, gear_ratio: 10.0, cia402: {rated_torque: 0.6, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 6.0, position_min_deg: -90, position_max_deg: 90, tracking_error_deg: 20}
   - name: j11
     bus: d
-    driver: {protocol: cia402, node_id: 11, gear_ratio: 10.0, cia402: {rated_torque: 0.3, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 11, gear_ratio: 10.0, cia402: {rated_torque: 0.3, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 3.0, position_min_deg: -90, position_max_deg: 90, tracking_error_deg: 20}
   - name: j12
     bus: d
-    driver: {protocol: cia402, node_id: 12, gear_ratio: 10.0, cia402: {rated_torque: 0.1, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 12, gear_ratio: 10.0, cia402: {rated_torque: 0.1, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 1.0, position_min_deg: -90, position_max_deg: 90, tracking_error_deg: 20}
 plant:
   motor:

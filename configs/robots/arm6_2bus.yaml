@@ -17,27 +17,27 @@ buses:
 joints:
   - name: j1
     bus: a
-    driver: {protocol: cia402, node_id: 1, gear_ratio: 10.0, cia402: {rated_torque: 10.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 1, gear_ratio: 10.0, cia402: {rated_torque: 10.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 100.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j2
     bus: a
-    driver: {protocol: cia402, node_id: 2, gear_ratio: 10.0, cia402: {rated_torque: 6.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 2, gear_ratio: 10.0, cia402: {rated_torque: 6.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 60.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j3
     bus: a
-    driver: {protocol: cia402, node_id: 3, gear_ratio: 10.0, cia402: {rated_torque: 3.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 3, gear_ratio: 10.0, cia402: {rated_torque: 3.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 30.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j4
     bus: b
-    driver: {protocol: cia402, node_id: 4, gear_ratio: 10.0, cia402: {rated_torque: 1.0, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 4, gear_ratio: 10.0, cia402: {rated_torque: 1.0, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 10.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j5
     bus: b
-    driver: {protocol: cia402, node_id: 5, gear_ratio: 10.0, cia402: {rated_torque: 0.4, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 5, gear_ratio: 10.0, cia402: {rated_torque: 0.4, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 4.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: j6
     bus: b
-    driver: {protocol: cia402, node_id: 6, gear_ratio: 10.0, cia402: {rated_torque: 0.15, counts_per_rev: 131072}}
+    driver: {protocol: cia402, node_id: 6, gear_ratio: 10.0, cia402: {rated_torque: 0.15, position_source: joint_encoder, counts_per_rev: 131072}}
     limits: {torque: 1.5, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
 plant:
   motor:

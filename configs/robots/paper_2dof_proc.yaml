@@ -15,7 +15,9 @@ joints:
       protocol: cia402
       node_id: 1
       gear_ratio: 10.0          # motor turns per joint turn
-      cia402: {rated_torque: 10.0, counts_per_rev: 131072}   # 0x6076 [N m, motor side]; 17-bit motor encoder
+      # 0x6076 [N m, motor side]; a 17-bit motor encoder (0x6064) and the joint encoder (0x60E4:1),
+      # which is the joint's position
+      cia402: {rated_torque: 10.0, position_source: joint_encoder, counts_per_rev: 131072}
     limits: {torque: 200.0, position_min_deg: -120, position_max_deg: 120, tracking_error_deg: 20}
   - name: elbow
     bus: sim0
@@ -23,7 +25,7 @@ joints:
       protocol: cia402
       node_id: 2
       gear_ratio: 10.0
-      cia402: {rated_torque: 10.0, counts_per_rev: 131072}
+      cia402: {rated_torque: 10.0, position_source: joint_encoder, counts_per_rev: 131072}
     limits: {torque: 200.0, position_min_deg: -150, position_max_deg: 150, tracking_error_deg: 20}
 plant:
   motor:

@@ -20,6 +20,8 @@ joints:
       node_id: 1
       gear_ratio: 50.0          # motor turns per joint turn
       direction: 1              # -1 if positive torque turns the joint negative (`cdr-rt jog` tells)
+      # position from the motor encoder 0x6064 (position_source: motor_encoder, the default); a drive with a
+      # joint (load-side) encoder input: position_source: joint_encoder (0x60E4:1)
       cia402: {rated_torque: 0.5, counts_per_rev: 4096, rpdo_timeout_ms: 100}
     limits: {torque: 20.0, position_min_deg: -170, position_max_deg: 170, velocity_deg_s: 180,
              tracking_error_deg: 10}

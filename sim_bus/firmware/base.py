@@ -18,7 +18,14 @@ from drivers.base import Units
 class Twin(ABC):
     """A simulated drive on one bus. The world calls on_frame for every frame on its bus (at the
     frame's time) and on_period at every control-period boundary with the joint's measured
-    position and velocity; the twin's timers (heartbeats, cyclic frames, watchdogs) run there."""
+    position and velocity; the twin's timers (heartbeats, cyclic frames, watchdogs) run there.
+
+    Two sensors are behind a drive: the joint encoder (`q`, `qd`: the plant's sensor model,
+    `plant.sensor`, after the cable) and the motor (`phi`, `phid`: the motor's angle and velocity
+    before the cable, at the joint side, i.e. motor shaft / gear, as the plant's state carries
+    them; a drive quantises it with its own encoder). The world gives both at every instant a
+    drive looks (`sample`). A twin with no plant behind it (bare, in a test) sees a rigid
+    transmission: its motor follows the joint it is given."""
 
     protocol = ""
 
@@ -31,6 +38,9 @@ class Twin(ABC):
         self.torque_motor = 0.0      # torque the drive applies, motor side [N m]
         self.q = 0.0                 # measured joint position [rad]
         self.qd = 0.0                # joint velocity [rad/s]
+        self.phi = 0.0               # motor angle at the joint side (motor shaft / gear) [rad], true
+        self.phid = 0.0              # its velocity [rad/s]
+        self.compliant = False       # True once a world gives the motor's own angle (sample)
         self.silent = False          # fault injection: stops transmitting (still listens)
         self.deaf = False            # fault injection: stops listening too
         self.last_rx = 0.0
@@ -56,11 +66,25 @@ class Twin(ABC):
         commands); the timeout runs from this one."""
         return None
 
+    def sample(self, q: float, qd: float, phi: float, phid: float) -> None:
+        """The sensors at the present instant: joint encoder (q, qd) and motor (phi, phid), joint side."""
+        self.q, self.qd, self.phi, self.phid = q, qd, phi, phid
+        self.compliant = True
+
     def motor_angle(self) -> float:
+        """The joint encoder's reading at the motor side (gear x q): what a twin reports whose
+        protocol carries one position (MIT, ODrive)."""
         return self.units.motor_angle(self.q)
 
     def motor_velocity(self) -> float:
         return self.units.motor_velocity(self.qd)
+
+    def motor_shaft_angle(self) -> float:
+        """The motor's own angle before the cable [rad, motor side], what a motor encoder sees."""
+        return self.units.motor_angle(self.phi)
+
+    def motor_shaft_velocity(self) -> float:
+        return self.units.motor_velocity(self.phid)
 
     @abstractmethod
     def on_frame(self, msg: can.Message, t: float) -> None:
@@ -74,6 +98,8 @@ class Twin(ABC):
 
     def on_period(self, t: float, q: float, qd: float) -> None:
         self.q, self.qd = q, qd
+        if not self.compliant:       # no plant behind the twin: a rigid transmission
+            self.phi, self.phid = q, qd
 
     def power_on(self, t: float) -> None:  # noqa: B027 - an optional hook
         """Boot: announce on the bus the way the real drive does."""

@@ -27,6 +27,18 @@ and produces torque in CST only. A reboot loses the home position (kept in RAM).
 the actual values (0x6064, 0x606C, 0x6077) return the present values, as a drive does, also in
 PRE-OPERATIONAL where no SYNC refreshes them. 0x608F position encoder resolution (increments per
 motor revolution) and 0x6502 supported drive modes (homing, CST) describe it to a master.
+
+Two encoders, as on a drive with a load-side (dual-loop) encoder input: position actual 0x6064 is
+the motor encoder (the motor's angle before the cable, floor-quantised at 0x608F increments per
+motor turn) and velocity actual 0x606C the motor's velocity; the joint encoder after the cable
+(the plant's sensor model: its resolution is the plant's `sensor.bits` per joint turn) is the
+first additional position actual value 0x60E4:1 (IEC 61800-7-201 / CiA 402 "Additional position
+actual value", an ARRAY of INTEGER32, mappable). 0x60E4:1 is in the same increments as 0x6064
+(0x608F increments per motor turn, i.e. 0x608F x gear per joint turn), as a dual-loop drive scales
+its second encoder into the user position units through its gear factors; both then read in
+motor increments and their difference is the cable's deflection x gear (a 17-bit joint encoder
+behind a 10:1 gear moves 0x60E4:1 in steps of 10). Homing sets the zero of both at the present
+pose: both read -home offset there.
 """
 
 from __future__ import annotations
@@ -54,7 +66,7 @@ ABORT_RANGE, ABORT_STATE = 0x06090030, 0x08000022
 ERR_GENERIC, ERR_COMMUNICATION = 0x01, 0x10    # error register 0x1001 bits
 SUPPORTED_MODES = (protocol.MODE_HOMING, protocol.MODE_CST)
 HOMING_CURRENT_POSITION = (35, 37)             # the homing methods that take the present position
-ACTUALS = (0x6064, 0x606C, 0x6077)             # read live over SDO
+ACTUALS = (0x6064, 0x606C, 0x6077, 0x60E4)     # read live over SDO
 PDO_IDS = range(0x180, 0x580)                  # the default TPDO1-4 and RPDO1-4 COB-IDs of every node
 
 
@@ -86,7 +98,7 @@ def od_table(node: int, rated_mnm: int, counts_per_rev: int = 4096) -> dict[tupl
         (0x6041, 0): [0, 2, False, False],                # statusword
         (0x6060, 0): [0, 1, True, True],                  # modes of operation
         (0x6061, 0): [0, 1, True, False],                 # modes of operation display
-        (0x6064, 0): [0, 4, True, False],                 # position actual
+        (0x6064, 0): [0, 4, True, False],                 # position actual: the motor encoder
         (0x606C, 0): [0, 4, True, False],                 # velocity actual
         (0x6071, 0): [0, 2, True, True],                  # target torque [per mille]
         (0x6072, 0): [3000, 2, False, True],              # max torque [per mille]
@@ -97,6 +109,8 @@ def od_table(node: int, rated_mnm: int, counts_per_rev: int = 4096) -> dict[tupl
         (0x608F, 1): [counts_per_rev, 4, False, False],   # encoder increments
         (0x608F, 2): [1, 4, False, False],                # per motor revolutions
         (0x6098, 0): [0, 1, True, True],                  # homing method (0: none)
+        (0x60E4, 0): [1, 1, False, False],                # additional position actual value: entries
+        (0x60E4, 1): [0, 4, True, False],                 # the joint encoder [0x6064's increments]
         (0x6502, 0): [(1 << 5) | (1 << 9), 4, False, False],   # supported drive modes: homing, CST
     }
     for s in range(1, 5):
@@ -187,7 +201,8 @@ class Cia402Twin(Twin):
         self.state = states.NOT_READY
         self._cw_prev = 0
         self._last_hb = -math.inf
-        self.position_origin = 0      # increments subtracted from the encoder: set by homing
+        self.position_origin = 0      # increments subtracted from the motor encoder: set by homing
+        self.joint_origin = 0         # and from the joint encoder (0x60E4:1)
         self.homing = "idle"          # idle, attained, error
         self._reset_comm_state()
         self._derive()
@@ -236,6 +251,7 @@ class Cia402Twin(Twin):
         self._e_status = od[(0x6041, 0)]
         self._e_target, self._e_max = od[(0x6071, 0)], od[(0x6072, 0)]
         self._e_pos, self._e_vel, self._e_tq = od[(0x6064, 0)], od[(0x606C, 0)], od[(0x6077, 0)]
+        self._e_joint = od.get((0x60E4, 1), [0, 4, True, False])    # a drive without the input: nowhere
         self._e_hb = od[(0x1017, 0)]
         self._steady: tuple[int, str, int, str] | None = None   # see _controlword
 
@@ -271,7 +287,7 @@ class Cia402Twin(Twin):
     def reboot(self, t: float) -> None:
         """A drive that resets (brown-out, watchdog): boot-up mid-run, torque off, its RAM configuration lost."""
         self.od = self._factory()
-        self.position_origin = 0
+        self.position_origin = self.joint_origin = 0
         self.homing = "idle"
         self._derive()
         self.power_on(t)
@@ -621,9 +637,16 @@ class Cia402Twin(Twin):
             out += min(max(value, lo), hi).to_bytes(size, "little", signed=signed)
         return bytes(out)
 
+    def _encoders(self) -> tuple[int, int]:
+        """(motor encoder, joint encoder) in increments of 0x608F per motor turn, before the home."""
+        cpr = self.counts_per_rad
+        return (int(math.floor(self.motor_shaft_angle() * cpr)), int(math.floor(self.motor_angle() * cpr)))
+
     def _update_actuals(self) -> None:
-        self._e_pos[0] = int(math.floor(self.motor_angle() * self.counts_per_rad)) - self.position_origin
-        self._e_vel[0] = int(round(self.motor_velocity() * self.vel_per_rad_s))
+        motor, joint = self._encoders()
+        self._e_pos[0] = motor - self.position_origin
+        self._e_joint[0] = joint - self.joint_origin
+        self._e_vel[0] = int(round(self.motor_shaft_velocity() * self.vel_per_rad_s))
         self._e_tq[0] = int(round(self.torque_motor / self.rated * 1000.0))
 
     # ------------------------------------------------------------ the 402 state machine
@@ -658,8 +681,9 @@ class Cia402Twin(Twin):
         if self._get(0x6098, 0) not in HOMING_CURRENT_POSITION:
             self.homing = "error"
             return
-        raw = int(math.floor(self.motor_angle() * self.counts_per_rad))
-        self.position_origin = raw + self._get(0x607C, 0)     # zero position = home position + home offset
+        motor, joint = self._encoders()
+        offset = self._get(0x607C, 0)                 # zero position = home position + home offset
+        self.position_origin, self.joint_origin = motor + offset, joint + offset
         self.homing = "attained"
         self._update_actuals()
 
@@ -723,6 +747,7 @@ NAMES = {0x6040: "Controlword", 0x6041: "Statusword", 0x6060: "Modes of operatio
          0x1006: "Communication cycle period", 0x1014: "COB-ID EMCY", 0x1016: "Consumer heartbeat time",
          0x1017: "Producer heartbeat time", 0x1019: "Synchronous counter overflow value", 0x1029: "Error behavior",
          0x603F: "Error code", 0x6007: "Abort connection option code", 0x607C: "Home offset",
+         0x60E4: "Additional position actual value",
          0x608F: "Position encoder resolution", 0x6098: "Homing method", 0x6502: "Supported drive modes"}
 
 

@@ -1,0 +1,172 @@
+"""Two encoders on the simulated CiA 402 drives: the motor's (0x6064) before the cable, the joint's
+(0x60E4:1) after it; the driver takes the joint's position from the one the robot file names."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+
+import can
+import canopen
+import numpy as np
+import pytest
+from canopen.sdo.exceptions import SdoAbortedError
+
+import sim_bus.firmware.cia402 as twin
+from cdr_rt.config import ConfigError
+from cdr_rt.launch import launch
+from drivers import cia402 as C
+from drivers.base import BringupError
+from sim_bus.firmware.cia402 import object_dictionary
+
+from drives_helpers import TwinHost, robot
+from helpers import lockstep_run
+
+CPR = 131072
+COUNTS_PER_RAD = CPR / (2 * math.pi)
+JOINT_STEP = 2 * math.pi / 2**17            # the shipped 17-bit joint encoder [rad per joint count]
+
+
+@pytest.fixture
+def drive():
+    """One bare simulated drive (node 1) and a canopen master; its motor ahead of the joint by 1 mrad."""
+    host = TwinHost([robot("cia402").joints[0]], q=0.3)
+    tw = host.twins[0]
+    tw.sample(0.3, 0.0, 0.301, 0.5)
+    net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.02
+    net.connect(interface="virtual", channel=host.channel)
+    node = canopen.RemoteNode(1, object_dictionary(1, 10000))
+    net.add_node(node)
+    try:
+        yield host, node, tw
+    finally:
+        net.disconnect()
+        host.close()
+
+
+def test_0x6064_is_the_motor_behind_the_cable_and_0x60E4_the_joint_in_the_same_increments(drive):
+    host, node, tw = drive
+    motor, joint = math.floor(10 * 0.301 * COUNTS_PER_RAD), math.floor(10 * 0.3 * COUNTS_PER_RAD)
+    assert node.sdo[0x6064].raw == motor
+    assert node.sdo[0x60E4][0].raw == 1
+    assert node.sdo[0x60E4][1].raw == joint
+    assert node.sdo[0x606C].raw == round(10 * 0.5 * 60 / (2 * math.pi))      # the motor's velocity [rpm]
+    with pytest.raises(SdoAbortedError):
+        node.sdo[0x60E4][1].raw = 0                                         # read-only
+    # homing on the current position zeroes both encoders: each reads -home offset here
+    node.sdo[0x6098].raw = 37
+    node.sdo[0x607C].raw = 7
+    node.sdo[0x6060].raw = C.MODE_HOMING
+    for cw in (0x06, 0x07, 0x0F, 0x1F):
+        node.sdo[0x6040].raw = cw
+    assert node.sdo[0x6041].raw & C.SW_HOMING_ATTAINED
+    assert (node.sdo[0x6064].raw, node.sdo[0x60E4][1].raw) == (-7, -7)
+    tw.sample(0.31, 0.0, 0.3105, 0.0)
+    assert node.sdo[0x6064].raw == math.floor(10 * 0.3105 * COUNTS_PER_RAD) - motor - 7
+    assert node.sdo[0x60E4][1].raw == math.floor(10 * 0.31 * COUNTS_PER_RAD) - joint - 7
+    tw.reboot(host.t)
+    assert tw.position_origin == tw.joint_origin == 0
+
+
+def _driver(source: str, other: bool = False) -> C.Cia402Driver:
+    j = robot("cia402").joints[0]
+    cfg = dataclasses.replace(j.driver, cia402=dataclasses.replace(j.driver.cia402, position_source=source,
+                                                                   other_encoder_mapped=other))
+    return C.Cia402Driver(j.name, cfg, 0.001)
+
+
+@pytest.mark.parametrize("source,tpdo1,tpdo3", [("joint_encoder", 0x60E40120, 0x60640020),
+                                               ("motor_encoder", 0x60640020, 0x60E40120)])
+def test_the_joints_position_object_is_mapped_into_tpdo1_and_the_other_only_if_asked(source, tpdo1, tpdo3):
+    plain = _driver(source).configuration()
+    assert (0x1A00, 2, tpdo1, 4) in plain
+    assert not any(index in (0x1802, 0x1A02) for index, *_ in plain)          # the default's bus load
+    assert _driver(source).frames_per_cycle() == [4, 8]
+    both = _driver(source, other=True)
+    cfg = both.configuration()
+    assert (0x1A02, 1, tpdo3, 4) in cfg and (0x1802, 1, C.TPDO3 + 1, 4) == cfg[cfg.index((0x1A02, 0, 1, 1)) + 2]
+    assert both.frames_per_cycle() == [4, 8, 4]
+
+
+def test_tpdo3_carries_the_motor_encoder_into_the_feedback():
+    d = _driver("joint_encoder", other=True)
+    d.handle(_frame(C.TPDO1 + 1, C.encode_tpdo1(0x0237, 30000, 0)), 1.0)
+    d.handle(_frame(C.TPDO3 + 1, struct.pack("<i", 30010)), 1.0)
+    assert d.feedback.position == pytest.approx(30000 / COUNTS_PER_RAD / 10, abs=1e-15)
+    assert d.feedback.motor_position == pytest.approx(30010 / COUNTS_PER_RAD / 10, abs=1e-15)
+    with pytest.raises(C.ProtocolError, match="TPDO3 must be 4 bytes"):
+        d.handle(_frame(C.TPDO3 + 1, b"\0\0\0"), 1.0)
+    m = _driver("motor_encoder")
+    m.handle(_frame(C.TPDO1 + 1, C.encode_tpdo1(0x0237, 30010, 0)), 1.0)
+    assert m.feedback.motor_position == m.feedback.position
+    assert math.isnan(_driver("joint_encoder").feedback.motor_position)
+
+
+def _frame(arb, data):
+    return can.Message(arbitration_id=arb, data=bytes(data), is_extended_id=False)
+
+
+SRC = "robot.joints.{}.driver.cia402.{}"
+
+
+@pytest.fixture(scope="module")
+def both_encoders():
+    """The default run, the joint's position from the joint encoder and the motor's in TPDO3, enabled."""
+    run = lockstep_run("cia402", **{SRC.format(i, "other_encoder_mapped"): True for i in (0, 1)})
+    L = launch(run)
+    try:
+        L.loop.start()
+        L.loop.begin()
+        for _ in range(300):
+            L.loop.cycle()
+        yield L
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+def test_the_loop_gets_the_joint_encoder_and_the_motor_encoder_differs_by_the_cables_deflection(both_encoders):
+    L = both_encoders
+    plant = L.sims[0].plant
+    fb = [d.feedback for d in L.loop.drivers]
+    q = np.array([f.position for f in fb])
+    qm = np.array([f.motor_position for f in fb])
+    # one SYNC old at the read; the robot holds its start pose against gravity at this point of case 1
+    deflection = plant.phi[0] - plant.q[0]
+    assert np.all(np.abs(deflection) > 4 * JOINT_STEP)          # the cable deflects under gravity and motion
+    assert np.abs(q - plant.q[0]).max() < 3 * JOINT_STEP + 1e-3 * np.abs(plant.qd[0]).max()
+    assert np.abs((qm - q) - deflection).max() < 3 * JOINT_STEP + 1e-3 * np.abs(plant.qd[0] - plant.phid[0]).max()
+    # the joint's position is the 17-bit joint encoder's: 0x60E4:1 moves in steps of gear = 10 increments
+    # (floor of gear x the encoder's angle in 0x6064's increments: a multiple of 10 or one below it)
+    counts = np.round(q * 10 * COUNTS_PER_RAD).astype(int)
+    assert set((counts % 10).tolist()) <= {0, 9}
+
+
+def test_read_position_reads_the_position_source_and_read_encoders_both(both_encoders):
+    L = both_encoders
+    d = L.loop.drivers[0]
+    link = L.loop.session.link(d)
+    joint, motor = d.read_encoders(link)
+    assert d.read_position(link) == joint
+    assert motor is not None and motor - joint == pytest.approx(L.sims[0].plant.phi[0, 0] - L.sims[0].plant.q[0, 0],
+                                                                abs=3 * JOINT_STEP)
+
+
+def test_a_drive_without_a_joint_encoder_input_is_refused_at_bring_up_naming_the_key(monkeypatch):
+    factory = twin.od_table
+    monkeypatch.setattr(twin, "od_table", lambda *a: {k: v for k, v in factory(*a).items() if k[0] != 0x60E4})
+    L = launch(lockstep_run("cia402", **{"robot.buses.sim0.channel": "no-joint-encoder"}))   # a world of its own
+    try:
+        with pytest.raises(BringupError, match="0x60E4:1.*position_source: motor_encoder"):
+            L.loop.start()
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+def test_a_wrong_position_source_names_the_file_line_and_key():
+    key = r"joints\[0\].driver.cia402.position_source"
+    with pytest.raises(ConfigError, match=rf"paper_2dof.yaml:\d+: {key}: must be one"):
+        lockstep_run("cia402", **{SRC.format(0, "position_source"): "joint"})
