@@ -213,6 +213,11 @@ class Driver(ABC):
     def torque_resolution(self) -> float:
         """Torque step at the joint [N m] that the protocol can carry (0: float)."""
 
+    def encoder_note(self, link: Link, zeroed: bool) -> str:
+        """Bring-up tools: what a zero at the present pose (`zeroed`: the drive's own, else an offset)
+        means for an encoder the drive reports besides the joint's position; "" where it has one."""
+        return ""
+
     # -- lifecycle (ros2_control's on_configure / on_activate / on_deactivate)
     def configure(self, link: Link) -> None:  # noqa: B027 - an optional hook
         """Bring the drive to 'ready, no torque' (brakes engaged), with its drive-side timeout set."""

@@ -437,6 +437,21 @@ class Cia402Driver(Driver):
             joint = None
         return joint, motor
 
+    def encoder_note(self, link: Link, zeroed: bool) -> str:
+        """The other encoder after a zero: homing zeroes both (their difference then is the
+        transmission's deflection relative to this pose); an offset leaves the drive's zeros alone."""
+        joint, motor = self.read_encoders(link)
+        if joint is None:
+            return ""
+        diff = math.degrees(motor - joint)
+        other = "motor encoder 0x6064" if not self.position_is_motor else "joint encoder 0x60E4:1"
+        mine = "joint encoder 0x60E4:1" if not self.position_is_motor else "motor encoder 0x6064"
+        if zeroed:
+            return (f"position from the {mine}; the {other} was zeroed at the same pose (motor - joint {diff:.4f} deg "
+                    f"now: the deflection relative to this pose)")
+        return (f"position from the {mine}; the {other} keeps the drive's zero: motor - joint {diff:.4f} deg here "
+                f"(the transmission's deflection plus the two encoders' zero difference)")
+
     def _read_encoder(self, link: Link, obj: tuple[int, int]) -> float:
         counts = self.sdo(link, *obj)
         assert counts is not None

@@ -126,6 +126,9 @@ class JointReport:
     state: str = "no answer"
     errors: str = "unknown"
     position_deg: float | None = None          # joint angle as the robot file (and calibration) maps it
+    # each encoder the drive reports, as a joint angle [deg] (CiA 402 with a joint encoder: both, and
+    # their difference, the transmission's deflection since the drive's zero)
+    encoders_deg: dict[str, float] = field(default_factory=dict)
     checks: list[Check] = field(default_factory=list)
 
     @property
@@ -153,6 +156,8 @@ class JointReport:
                  f"  state:     {self.state}",
                  f"  errors:    {self.errors}",
                  f"  position:  {'unknown' if self.position_deg is None else f'{self.position_deg:.4f} deg'}"]
+        if self.encoders_deg:
+            lines.append("  encoders:  " + ", ".join(f"{k} {v:.4f} deg" for k, v in self.encoders_deg.items()))
         lines += [f"  {c.what + ':':26s} {mark[c.ok]:8s} {c.detail}" for c in self.checks]
         return "\n".join(lines)
 
@@ -231,6 +236,25 @@ def _probe_cia402(d: cia402.Cia402Driver, link: Link, rep: JointReport) -> None:
                                 f"0x{modes:08X}: {', '.join(has) or 'neither CST nor homing'} (CST is needed)"))
     q = _try(d.read_position, link)
     rep.position_deg = None if q is None else math.degrees(q)
+    _encoders(d, link, rep)
+
+
+def _encoders(d: cia402.Cia402Driver, link: Link, rep: JointReport) -> None:
+    """Both encoders where the drive has a joint encoder (0x60E4:1), and what the position is taken from."""
+    both = _try(d.read_encoders, link)
+    if both is None:
+        return
+    joint, motor = both
+    source = f"{d.cfg.cia402.position_source} ({'0x6064' if d.position_is_motor else '0x60E4:1'})"
+    if joint is None:
+        rep.checks.append(Check("encoders", None, f"motor encoder 0x6064 only (no 0x60E4:1); position from {source}"))
+        return
+    rep.encoders_deg = {"joint encoder 0x60E4:1": math.degrees(joint), "motor encoder 0x6064": math.degrees(motor),
+                        "motor - joint": math.degrees(motor - joint)}
+    rep.checks.append(Check("encoders", None, f"joint {math.degrees(joint):.4f} deg, motor/gear "
+                                              f"{math.degrees(motor):.4f} deg: motor - joint "
+                                              f"{math.degrees(motor - joint) * 3600:.1f} arcsec (the transmission's "
+                                              f"deflection since the drive's zero); position from {source}"))
 
 
 def _probe_mit(d: mit.MitDriver, link: Link, rep: JointReport) -> None:

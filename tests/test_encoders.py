@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import struct
 
 import can
@@ -14,12 +15,16 @@ import pytest
 from canopen.sdo.exceptions import SdoAbortedError
 
 import sim_bus.firmware.cia402 as twin
+from cdr_rt.bringup.probe import inspect
+from cdr_rt.bringup.rig import Rig
+from cdr_rt.bringup.zero import zero
 from cdr_rt.config import ConfigError
 from cdr_rt.launch import launch
 from drivers import cia402 as C
 from drivers.base import BringupError
 from sim_bus.firmware.cia402 import object_dictionary
 
+from bringup_helpers import robot_file, true_robot
 from drives_helpers import TwinHost, robot
 from helpers import lockstep_run
 
@@ -170,3 +175,48 @@ def test_a_wrong_position_source_names_the_file_line_and_key():
     key = r"joints\[0\].driver.cia402.position_source"
     with pytest.raises(ConfigError, match=rf"paper_2dof.yaml:\d+: {key}: must be one"):
         lockstep_run("cia402", **{SRC.format(0, "position_source"): "joint"})
+
+
+# ------------------------------------------------------------------ bring-up tools
+
+
+def test_inspect_shows_both_encoders_and_zero_homes_the_one_the_position_comes_from(tmp_path):
+    path = robot_file(tmp_path)                         # joint encoder as the position, the ideal sensor
+    with true_robot(path, pose_deg=(12.0, -25.0), zero_offsets=(0.2, -0.3)) as sim:
+        deflection = np.degrees(sim.plant.phi[0] - sim.plant.q[0])      # the cable holds the arm up
+        assert np.all(np.abs(deflection) > 0.005)
+        with Rig.open(path, lockstep=True) as rig:
+            before = inspect(rig, listen=0.05, scan=False)
+            res = zero(rig, np.degrees(sim.q), "drive")
+        with Rig.open(path, lockstep=True) as rig:                   # the calibration loaded
+            after = inspect(rig, listen=0.05, scan=False)
+        step = math.degrees(2 * math.pi / (CPR * 10))
+        for i, rep in enumerate(before.joints):
+            enc = rep.encoders_deg
+            assert enc["motor - joint"] == pytest.approx(deflection[i], abs=2 * step)
+            assert rep.position_deg == enc["joint encoder 0x60E4:1"]
+            check = next(c.detail for c in rep.checks if c.what == "encoders")
+            assert "position from joint_encoder (0x60E4:1)" in check
+        for j, rep in zip(res.joints, after.joints, strict=True):
+            assert "the motor encoder 0x6064 was zeroed at the same pose" in j.how
+            assert abs(rep.encoders_deg["motor - joint"]) < 2 * step        # both zeroed at the pose
+            assert rep.position_deg == pytest.approx(j.pose_deg, abs=2 * step)
+        assert all(tw.joint_origin != 0 and tw.position_origin != 0 for tw in sim.twins)
+
+
+def test_an_offset_zero_on_the_motor_encoder_leaves_the_joint_encoder_and_says_so(tmp_path):
+    path = robot_file(tmp_path, edits=(("position_source: joint_encoder", "position_source: motor_encoder"),
+                                       ("position_source: joint_encoder", "position_source: motor_encoder")))
+    with true_robot(path, pose_deg=(12.0, -25.0)) as sim:
+        deflection = np.degrees(sim.plant.phi[0] - sim.plant.q[0])
+        with Rig.open(path, lockstep=True) as rig:
+            motor = np.degrees(rig.positions())
+            assert motor == pytest.approx(np.degrees(sim.q) + deflection, abs=1e-3)   # the motor's, not the joint's
+            res = zero(rig, np.degrees(sim.q), "offset")
+        with Rig.open(path, lockstep=True) as rig:                   # the calibration loaded
+            assert np.degrees(rig.positions()) == pytest.approx(np.degrees(sim.q), abs=1e-3)
+        for j, d in zip(res.joints, deflection, strict=True):
+            assert "position from the motor encoder 0x6064; the joint encoder 0x60E4:1 keeps the drive's zero" in j.how
+            said = float(re.search(r"motor - joint (-?[0-9.]+) deg here", j.how).group(1))
+            assert said == pytest.approx(d, abs=2e-4)             # two increments of 0x6064 at the joint
+        assert all(tw.joint_origin == tw.position_origin == 0 for tw in sim.twins)

@@ -12,8 +12,11 @@ Two ways to get from there to the calibration (cdr_rt.calibration):
   reading maps to the pose: zero_offset = pose - (angle read - zero_offset in use).
 
 After a drive zero the tool reads the drive back (it must read 0 at the pose); it refuses to
-write the file if a joint would not read its pose through the new offset. Joints not zeroed
-keep their entry in an existing calibration file.
+write the file if a joint would not read its pose through the new offset. A drive with two
+encoders (CiA 402 with a joint encoder 0x60E4:1 besides the motor's 0x6064) is zeroed on the one
+the joint's position comes from (`driver.cia402.position_source`); homing zeroes the other at the
+same pose too, an offset leaves it alone, and the tool says which (`Driver.encoder_note`).
+Joints not zeroed keep their entry in an existing calibration file.
 """
 
 from __future__ import annotations
@@ -97,6 +100,8 @@ def zero(rig: Rig, pose_deg: Sequence[float] | None = None, method: str = "drive
         if abs(math.degrees(after - target)) > tol:
             raise BringupRefused(f"{d.joint}: reads {math.degrees(after):.4f} deg after zeroing, pose "
                                  f"{pose[i]:.4f} deg: not written")
+        note = d.encoder_note(link, zeroed=method == "drive")       # a drive's other encoder, if any
+        how = f"{how}; {note}" if note else how
         out.append(JointZero(d.joint, float(pose[i]), math.degrees(before), offset, math.degrees(after), method, how))
         keep[d.joint] = JointCalibration(offset, "drive" if method == "drive" else "offset", float(pose[i]),
                                          float(motor), d.protocol, d.node_id)
