@@ -11,6 +11,8 @@ sample's own dt is an argument). `make_estimator` builds the one the configurati
 - `kalman`, `eso`, `levant`: a Kalman filter, a linear extended-state observer, Levant's robust
   exact differentiator (cdr_rt.estimators, each with its literature); the first two can take the
   applied torque as a known input (tau = Mbar qdd + N, eq 4).
+- `motor_encoder.fuse` (any method): the position the method runs on is the joint and motor
+  encoders' complementary fusion (cdr_rt.estimators.fused), where the drive reports both.
 
 Every method re-seeds rather than differentiates across a long gap (dt > max_gap_periods T):
 position at the new sample, velocity the mean over the gap, acceleration zero (a torque-driven
@@ -35,6 +37,8 @@ from .estimators import (
     KernelEstimator,
     LevantConfig,
     LevantDifferentiator,
+    MotorEncoderConfig,
+    MotorFusion,
 )
 from .schema import in_range, positive, spec
 
@@ -74,6 +78,9 @@ class EstimationConfig:
     torque_delay: int = spec(0, (lambda v: v >= 0, "must be >= 0"),
                              doc="samples by which the position lags the torque passed with it (a delayed sensor, "
                                  "drive feedback one cycle old): a torque-driven observer delays its input by this")
+    motor_encoder: MotorEncoderConfig = spec(MotorEncoderConfig(),
+                                             doc="fuse the drive's motor encoder into the position the method runs "
+                                                 "on (cdr_rt.estimators.fused, a complementary filter)")
     predict: bool = spec(False, doc="feed the law the state and reference at the instant its torque acts (the "
                                     "drives' known sample-to-torque delay), predicted from the estimate "
                                     "(cdr_rt.estimators.predict); false = the state of the sample")
@@ -86,6 +93,9 @@ class EstimationConfig:
 
     def check_period(self, period: float, err) -> None:
         nyq = 0.5 / period
+        if self.motor_encoder.fuse and max(np.atleast_1d(self.motor_encoder.crossover_hz)) >= nyq:
+            err("motor_encoder.crossover_hz", f"must be below the Nyquist frequency {nyq:g} Hz of the {period:g} s "
+                                              f"period, got {self.motor_encoder.crossover_hz}")
         for name in ("velocity_filter", "acceleration_filter", "nhat_filter"):
             f: FilterConfig = getattr(self, name)
             if f.order and f.cutoff_hz >= nyq:
@@ -165,6 +175,8 @@ class Differentiator:
     the gap, qdd = 0, its filters reset there (a difference across the gap is not an acceleration).
     """
 
+    fuses_motor = False
+
     def __init__(self, cfg: EstimationConfig, period: float):
         self.period = period
         self.max_gap = cfg.max_gap_periods * period
@@ -231,7 +243,7 @@ class Differentiator:
         return qd, qdd
 
 
-Estimator = Differentiator | KernelEstimator
+Estimator = Differentiator | KernelEstimator | MotorFusion
 
 
 def make_estimator(cfg: EstimationConfig, period: float, mbar: np.ndarray | None = None) -> Estimator:
@@ -242,8 +254,17 @@ def make_estimator(cfg: EstimationConfig, period: float, mbar: np.ndarray | None
     (a torque-driven observer then refuses to start, naming the key).
     Every estimator: reset(q, qd=None, qdd=None); update(q, dt=None, tau=None) -> (qd, qdd);
     .qd, .qdd the last estimate; .q its position estimate at the current instant (the last sample
-    for `filters`; the filtered sample carried over `torque_delay` intervals for the others).
+    for `filters`; the filtered sample carried over `torque_delay` intervals for the others);
+    .fuses_motor True where it takes the motor encoder beside the sample (`motor_encoder.fuse`:
+    then observe_motor(q_motor, fresh) before each update).
     """
+    est = _make(cfg, period, mbar)
+    if cfg.motor_encoder.fuse:
+        return MotorFusion(est, cfg.motor_encoder, period)
+    return est
+
+
+def _make(cfg: EstimationConfig, period: float, mbar: np.ndarray | None) -> Estimator:
     gap, delay = cfg.max_gap_periods, cfg.torque_delay
     if cfg.method == "kalman":
         return KalmanFilter(cfg.kalman, period, gap, delay, mbar)

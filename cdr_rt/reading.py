@@ -1,7 +1,8 @@
 """The read stage: drain every bus, wait (bounded) for each joint's fresh sample, supervise the drives.
 
 It fills the cycle record's raw samples (position, its own timestamp, the torque the drive
-reports) and their freshness; what to do about a bus, a drive or a frame that went wrong is
+reports, the motor encoder where the drive reports one besides the position) and their
+freshness; what to do about a bus, a drive or a frame that went wrong is
 the safety stage's call. Every read of a bus goes through drivers.bus_io.BusIO, which turns a
 failing bus into a flag instead of an exception.
 """
@@ -117,6 +118,7 @@ class Reader:
                 rec.q_raw[i] = fb.position
                 rec.stamp[i] = fb.sample_time
                 rec.tau_meas[i] = fb.torque
+                rec.q_motor[i] = fb.motor_position
             else:
                 rec.fresh[i] = False
                 rec.stale[i] += 1

@@ -31,6 +31,10 @@ class CycleRecord:
         self.q_raw = np.full(n, math.nan)       # newest position per joint [rad]
         self.stamp = np.full(n, -math.inf)      # its sample time (the frame's own timestamp)
         self.tau_meas = np.full(n, math.nan)    # torque the drive reports with it (nan: not reported)
+        # the motor encoder at the joint side (motor angle / gear) with the sample, where the drive
+        # reports one besides the joint's position (Feedback.motor_position; nan: not reported); it
+        # differs from the joint's position by the transmission's deflection (a cable's tau / KP)
+        self.q_motor = np.full(n, math.nan)
         self.fresh = np.zeros(n, dtype=bool)    # a new sample arrived this cycle
         self.stale = np.zeros(n, dtype=np.int64)  # consecutive cycles without one
         # estimate

@@ -92,6 +92,7 @@ class KernelEstimator:
 
     METHOD = ""
     ROWS = 4
+    fuses_motor = False            # takes no motor encoder beside the sample (cdr_rt.estimators.fused does)
     cfg: Any = None
     STEP: Callable = staticmethod(lambda *a: None)
     torque_input = False

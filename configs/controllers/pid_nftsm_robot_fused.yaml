@@ -1,0 +1,49 @@
+purpose: robot
+# The default controller with the joint and motor encoders fused (drives that report both).
+# pid_nftsm_robot.yaml's gains, Mbar, predictor and Nhat filter; the position the Kalman filter runs on
+# is the two encoders' fusion (cdr_rt/estimators/fused.py, a complementary filter: the 17-bit joint
+# encoder below 20 Hz, the 10x finer motor encoder's increments above). The cleaner position lets the filter run at 150 Hz instead of 70 (on the joint encoder alone
+# 150 Hz triples the error). It needs drives that report the motor encoder beside the joint's position:
+# CiA 402 with driver.cia402.other_encoder_mapped: true (robots/paper_2dof_two_encoders.yaml); on a joint
+# without one it runs on the joint encoder alone and warns. Measured (lockstep, case 1, after 1 s, the
+# plant's true joint angle; docs/can_protocols.md): RMS 0.0030/0.0027 deg against the default's
+# 0.0035/0.0032, max 0.018/0.015 against 0.021/0.018; Mbar stable up to 4x the configured on both joints.
+type: pid_nftsm
+gains:
+  # eta1, eta2 (eq 6) tuned on the CAN-loop pipeline of the shipped robots (docs/accuracy.md): the
+  # paper's 1.0 leaves ~0.01 deg of lag at the velocity reversals; 10 is a stiffer surface at no cost
+  # in the TDE margin (it sets the error dynamics, not the TDE's loop gain).
+  eta1: 10.0
+  eta2: 10.0
+  rho1: 0.9
+  rho2: 1.05
+  delta: 0.01
+  kp: 80.0
+  ki: 6.0
+  kd: 1.0
+  k1: 1.0
+  k2: 1.0
+  beta: 0.6
+  k3min: 1.0
+  k3max: 20.0
+  eps: [0.5, 0.3]
+  theta: 0.5
+  varphi: 0.01
+  # Mbar per joint with a TDE stability margin (`cdr-rt margin RUN`, docs/accuracy.md): on this
+  # pipeline the limits are 0.69/0.45 (CiA 402), 0.89/0.46 (MIT), 0.31/>0.72 (ODrive), so 0.15/0.09 is at
+  # most 48 % of a limit (ODrive's shoulder); the filters of the old default had 0.46/0.195, where the
+  # paper's elbow 0.15 (77 %) lost it on emulated and real wall-clock jitter.
+  mbar: [0.15, 0.09]
+# The estimation a real encoder and the bus's delays need (docs/accuracy.md): a Kalman filter with the
+# applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimators/kalman.py),
+# the law fed the state and reference at the instant its torque acts (predict: CiA 402's next SYNC, on
+# arrival for MIT and ODrive; cdr_rt/estimators/predict.py), Nhat low-passed at 150 Hz (without it the
+# loop loses the robot within two seconds). The filters of the paper's form (backward differences + low-pass):
+# pid_nftsm_robot_filters.yaml.
+estimation:
+  tde_delay: 1
+  method: kalman
+  kalman: {bandwidth_hz: 150.0, torque_input: true, inertia: [0.75, 0.4]}
+  motor_encoder: {fuse: true, crossover_hz: 20.0}
+  predict: true
+  nhat_filter: {order: 1, cutoff_hz: 150.0}        # first order on Nhat as a whole
