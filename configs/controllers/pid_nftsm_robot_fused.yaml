@@ -1,11 +1,12 @@
 purpose: robot
 # The default controller with the joint and motor encoders fused (drives that report both).
-# pid_nftsm_robot.yaml's gains, Mbar, predictor and Nhat filter; the position the Kalman filter runs on
-# is the two encoders' fusion (cdr_rt/estimators/fused.py, a complementary filter: the 17-bit joint
-# encoder below 20 Hz, the 10x finer motor encoder's increments above). The cleaner position lets the filter run at 150 Hz instead of 70 (on the joint encoder alone
-# 150 Hz triples the error). It needs drives that report the motor encoder beside the joint's position:
-# CiA 402 with driver.cia402.other_encoder_mapped: true (robots/paper_2dof_two_encoders.yaml); on a joint
-# without one it runs on the joint encoder alone and warns. Measured (lockstep, case 1, after 1 s, the
+# pid_nftsm_robot.yaml's gains, Mbar, predictor and Nhat filter; the position the Kalman filter runs
+# on is the two encoders' fusion (cdr_rt/estimators/fused.py, a complementary filter: the 17-bit joint
+# encoder below 20 Hz, the 10x finer motor encoder's increments above). The cleaner position lets the
+# filter run at 150 Hz instead of 70 (on the joint encoder alone 150 Hz triples the error). It needs
+# drives that report the motor encoder beside the joint's position: CiA 402 with
+# driver.cia402.other_encoder_mapped: true (robots/paper_2dof_two_encoders.yaml); a joint without one
+# runs on its joint encoder alone, with a warning. Measured (lockstep, case 1, after 1 s, against the
 # plant's true joint angle; docs/can_protocols.md): RMS 0.0030/0.0027 deg against the default's
 # 0.0035/0.0032, max 0.018/0.015 against 0.021/0.018; Mbar stable up to 4x the configured on both joints.
 type: pid_nftsm
