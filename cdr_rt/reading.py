@@ -9,6 +9,7 @@ failing bus into a flag instead of an exception.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -27,6 +28,9 @@ class Reader:
         self.clock = clock
         self.read_wait = read_wait            # [s] after the deadline
         self.frames_seen = np.zeros(len(self.drivers), dtype=np.int64)
+        # drivers whose motor encoder comes in a frame of its own, after the position's (CiA 402's TPDO3:
+        # on the wire behind every joint's TPDO1 by its higher COB-ID): a fresh sample waits for it too
+        self._motor_frames = [(i, d.feedback) for i, d in enumerate(self.drivers) if d.feedback.motor_expected]
         self.waited = 0                       # cycles that waited for feedback
         self.wait_timeouts = 0                # cycles whose wait ended without every sample
         # drive-timed schedules: which SYNC each joint's newest sample belongs to, counted from the
@@ -85,6 +89,9 @@ class Reader:
         for i, d in enumerate(self.drivers):
             if d.feedback.frames == seen[i]:
                 return False
+        for _, fb in self._motor_frames:
+            if fb.motor_stamp < fb.sample_time:
+                return False
         return True
 
     def read(self, rec: CycleRecord, wait: bool = True) -> None:
@@ -118,7 +125,8 @@ class Reader:
                 rec.q_raw[i] = fb.position
                 rec.stamp[i] = fb.sample_time
                 rec.tau_meas[i] = fb.torque
-                rec.q_motor[i] = fb.motor_position
+                # the motor encoder only with its own sample (at or after the position's): else none this cycle
+                rec.q_motor[i] = fb.motor_position if fb.motor_stamp >= fb.sample_time else math.nan
             else:
                 rec.fresh[i] = False
                 rec.stale[i] += 1

@@ -101,6 +101,9 @@ class Feedback:
     # where the drive reports it besides (or as) the position; it differs from the joint's
     # position by the transmission's deflection (a cable's tau / KP); nan if not reported
     motor_position: float = math.nan
+    motor_stamp: float = -math.inf  # the motor_position frame's own timestamp (its sample goes with the
+    #                                 position's when it is at or after sample_time)
+    motor_expected: bool = False    # the drive sends the motor encoder in a frame of its own (CiA 402 TPDO3)
     stamp: float = -math.inf        # clock time of the newest position frame
     sample_time: float = -math.inf  # the frame's own timestamp (bus receive time), for differentiation
     frames: int = 0                 # position frames received

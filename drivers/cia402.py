@@ -215,6 +215,7 @@ class Cia402Driver(Driver):
         self.other_mapped = o.other_encoder_mapped
         self.other_object = next(v for k, v in ENCODER_OBJECTS.items() if k != o.position_source)
         self.position_is_motor = o.position_source == "motor_encoder"
+        self.feedback.motor_expected = self.other_mapped and not self.position_is_motor
         self.vel_scale = (2 * math.pi / 60.0) / o.velocity_units_per_rpm  # vendor units -> rad/s (motor)
         self.hb_timeout = 3.0 * o.heartbeat_ms / 1000.0
         n = self.node_id
@@ -250,6 +251,7 @@ class Cia402Driver(Driver):
                 fb.position = self.units.joint_angle(pos * self.rad_per_count)
                 if self.position_is_motor:
                     fb.motor_position = fb.position
+                    fb.motor_stamp = fb.sample_time
                 fb.torque = self.units.joint_torque(trq / 1000.0 * self.rated)
                 fb.stamp = now
                 fb.sample_time = msg.timestamp or now
@@ -264,7 +266,9 @@ class Cia402Driver(Driver):
                     raise ProtocolError(f"TPDO3 must be 4 bytes, got {len(data)}")
                 (other,) = struct.unpack("<i", data)
                 if not self.position_is_motor:        # the joint's position is TPDO1's; this is the motor's
-                    self.feedback.motor_position = self.units.joint_angle(other * self.rad_per_count)
+                    fb = self.feedback
+                    fb.motor_position = self.units.joint_angle(other * self.rad_per_count)
+                    fb.motor_stamp = msg.timestamp or now
             elif cob == EMCY_BASE:
                 if len(data) != 8:
                     raise ProtocolError(f"EMCY must be 8 bytes, got {len(data)}")

@@ -20,6 +20,8 @@ from cdr_rt.bringup.rig import Rig
 from cdr_rt.bringup.zero import zero
 from cdr_rt.config import ConfigError
 from cdr_rt.launch import launch
+from cdr_rt.reading import Reader
+from cdr_rt.record import CycleRecord
 from drivers import cia402 as C
 from drivers.base import BringupError
 from sim_bus.firmware.cia402 import object_dictionary
@@ -220,3 +222,27 @@ def test_an_offset_zero_on_the_motor_encoder_leaves_the_joint_encoder_and_says_s
             said = float(re.search(r"motor - joint (-?[0-9.]+) deg here", j.how).group(1))
             assert said == pytest.approx(d, abs=2e-4)             # two increments of 0x6064 at the joint
         assert all(tw.joint_origin == tw.position_origin == 0 for tw in sim.twins)
+
+
+def test_the_reader_pairs_the_motor_encoder_with_its_own_sample_and_waits_for_it():
+    """TPDO3 follows every joint's TPDO1 on the wire (a higher COB-ID loses arbitration): a read that
+    finds the position without its motor reading waits for it, and never pairs it with the last one."""
+    d = _driver("joint_encoder", other=True)
+    reader = Reader({}, [d], None, 0.0)
+    rec = CycleRecord(1, 0.001)
+
+    def frame(arb, data, t):
+        m = _frame(arb, data)
+        m.timestamp = t
+        d.handle(m, t)
+    frame(C.TPDO1 + 1, C.encode_tpdo1(0x0237, 30000, 0), 1.0)
+    frame(C.TPDO3 + 1, struct.pack("<i", 30010), 1.0002)
+    frame(C.TPDO1 + 1, C.encode_tpdo1(0x0237, 30100, 0), 1.001)       # the next SYNC's, its TPDO3 not yet in
+    assert not reader._all_fresh()
+    reader.read(rec, wait=False)
+    assert rec.fresh[0] and rec.q_raw[0] == d.feedback.position and math.isnan(rec.q_motor[0])
+    frame(C.TPDO1 + 1, C.encode_tpdo1(0x0237, 30200, 0), 1.002)
+    frame(C.TPDO3 + 1, struct.pack("<i", 30215), 1.0022)
+    assert reader._all_fresh()
+    reader.read(rec, wait=False)
+    assert rec.q_motor[0] == pytest.approx(30215 / COUNTS_PER_RAD / 10, abs=1e-15)
