@@ -18,7 +18,8 @@ then runs on q_f instead of q_j: its velocity and acceleration get the motor enc
 at high frequency. What is not modelled: the deflection's own fast part (the cable's oscillation,
 the motor moving ahead of the joint under a torque step; for the two-mass model of an elastic
 joint see [De Luca & Book 2016]) passes into q_f above the crossover as if it were the joint's
-motion. A first-order LPF per joint, exact-pole at each sample's own dt.
+motion. A first-order LPF per joint, exact-pole at each sample's own dt, one compiled step per
+sample (as the estimators').
 
 Where no motor encoder reading is there (nan: the drive does not report one, a robot without
 `driver.cia402.other_encoder_mapped`), a joint runs on its joint encoder alone; it starts fusing at
@@ -40,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from ..schema import Vec, positive, spec
-from .base import per_joint
+from .base import compiled, per_joint
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +57,25 @@ class MotorEncoderConfig:
                              doc="crossover of the complementary filter per joint [Hz]: the joint encoder below, the "
                                  "motor encoder's increments above (the deflection's changes faster than this pass "
                                  "as joint motion)")
+
+
+def fuse_step(z, corr, w, q, qm, fresh, dt, period, max_gap, out):
+    """One sample of the complementary filter per joint (flat arrays): z = LPF(q - qm) at the sample's
+    own dt, seeded at the first reading and after a gap; out = qm + z, or q + the last correction."""
+    for i in range(q.shape[0]):
+        h = dt[i]
+        if not (h > 0.0 and h < math.inf):
+            h = period
+        if fresh[i] and math.isfinite(qm[i]):
+            d = q[i] - qm[i]
+            if math.isnan(z[i]) or h > max_gap:
+                z[i] = d
+            else:
+                z[i] += (1.0 - math.exp(-w[i] * h)) * (d - z[i])
+            out[i] = qm[i] + z[i]
+        else:
+            out[i] = q[i] + corr[i]
+        corr[i] = out[i] - q[i]
 
 
 class MotorFusion:
@@ -79,6 +99,11 @@ class MotorFusion:
         self._z: np.ndarray | None = None        # LPF(q_joint - q_motor) per joint (nan: not fusing yet)
         self._corr: np.ndarray = np.zeros(0)     # the last q_f - q_joint per joint
         self._w_flat: np.ndarray = np.zeros(0)
+        self._nominal = np.zeros(0)
+        self._all = np.zeros(0, dtype=np.bool_)
+        self._step = compiled(fuse_step)
+        one, flag = np.zeros(1), np.ones(1, dtype=np.bool_)     # compile (or load) it now, not in the first cycle
+        self._step(one.copy(), one.copy(), one + 1.0, one, one, flag, one + self.period, self.period, 1.0, one.copy())
         self._checks = 0
         self._seen = np.zeros(0, dtype=bool)
 
@@ -115,25 +140,29 @@ class MotorFusion:
         A joint without a new motor reading (none reported, or no fresh sample: the estimate stage
         extrapolated q) keeps the last correction q_f - q_j."""
         q = np.asarray(q, dtype=float)
-        if self._z is None or self._z.shape != q.shape:
-            self._z = np.full(q.shape, math.nan)
-            self._corr = np.zeros(q.shape)
-            self._w_flat = per_joint(self._w, q.shape, "motor_encoder.crossover_hz").reshape(q.shape)
+        shape = q.shape
+        if self._z is None or self._z.size != q.size:
+            self._z = np.full(q.size, math.nan)
+            self._corr = np.zeros(q.size)
+            self._w_flat = per_joint(self._w, shape, "motor_encoder.crossover_hz")
+            self._nominal = np.full(q.size, self.period)
+            self._all = np.ones(q.size, dtype=np.bool_)
         if self._qm is None:
             return q
-        qm = np.broadcast_to(np.asarray(self._qm, dtype=float), q.shape)
-        new = np.isfinite(qm)
-        if self._fresh is not None:
-            new &= np.broadcast_to(np.asarray(self._fresh, dtype=bool), q.shape)
-        h = self.period if dt is None else np.where((np.asarray(dt) > 0) & np.isfinite(dt), dt, self.period)
-        alpha = 1.0 - np.exp(-self._w_flat * h)
-        d = q - qm
-        z = self._z
-        seed = np.isnan(z) | (np.asarray(h) > self.max_gap)       # the first reading, or after a gap
-        self._z = np.where(new, np.where(seed, d, z + alpha * (d - z)), z)
-        out = np.where(new, qm + self._z, q + self._corr)
-        self._corr = out - q
-        return out
+        qf = np.ascontiguousarray(q).reshape(-1)
+        qm = self._qm
+        if type(qm) is not np.ndarray or qm.shape != qf.shape or qm.dtype != np.float64:
+            qm = np.ascontiguousarray(np.broadcast_to(np.asarray(qm, dtype=float), shape)).reshape(-1)
+        fresh = self._all if self._fresh is None else self._fresh
+        if type(fresh) is not np.ndarray or fresh.shape != qf.shape or fresh.dtype != np.bool_:
+            fresh = np.ascontiguousarray(np.broadcast_to(np.asarray(fresh, dtype=np.bool_), shape)).reshape(-1)
+        if dt is None:
+            dtf = self._nominal
+        else:
+            dtf = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=float), shape)).reshape(-1)
+        out = np.empty(qf.size)
+        self._step(self._z, self._corr, self._w_flat, qf, qm, fresh, dtf, self.period, self.max_gap, out)
+        return out.reshape(shape)
 
     def update(self, q, dt=None, tau=None) -> tuple[np.ndarray, np.ndarray]:
         if self._qm is None:
