@@ -137,3 +137,16 @@ def test_fused_beats_the_joint_encoder_alone_on_every_joint_against_the_true_ang
     rms = lambda e: np.sqrt((e ** 2).mean(0))  # noqa: E731
     assert np.all(rms(e_fused) < 0.95 * rms(e_joint)), (rms(e_fused), rms(e_joint))
     assert np.all(np.abs(e_fused).max(0) < np.abs(e_joint).max(0))
+
+
+def test_the_compiled_step_keeps_its_one_signature_whatever_arrays_the_stage_passes():
+    """A second numba signature compiles in the middle of a run (half a second under the GIL: the
+    drives' RPDO deadline trips): non-uniform dt, read-only views and lists all take the warm one."""
+    pytest.importorskip("numba")
+    est = _fused()
+    est.reset(np.zeros(2))
+    qm = np.broadcast_to(np.array([0.001, 0.002]), (2,))           # read-only
+    for dt, fresh in ((None, None), (np.full(2, 0.0011), np.ones(2, dtype=bool)), ([0.001, 0.0009], [True, False])):
+        est.observe_motor(qm, fresh)
+        est.update(np.array([0.0, 0.001]), dt, np.zeros(2))
+    assert len(est._step.signatures) == 1

@@ -59,6 +59,14 @@ class MotorEncoderConfig:
                                  "as joint motion)")
 
 
+def _flat(a, shape: tuple[int, ...], dtype) -> np.ndarray:
+    """a as a flat, C-contiguous, writable array of dtype over `shape`: the kernel's one signature (a
+    read-only broadcast view would make numba compile a second one, in the middle of a run)."""
+    if type(a) is np.ndarray and a.dtype == dtype and a.shape == shape and a.flags.c_contiguous and a.flags.writeable:
+        return a.reshape(-1)
+    return np.array(np.broadcast_to(np.asarray(a, dtype=dtype), shape), dtype=dtype).reshape(-1)
+
+
 def fuse_step(z, corr, w, q, qm, fresh, dt, period, max_gap, out):
     """One sample of the complementary filter per joint (flat arrays): z = LPF(q - qm) at the sample's
     own dt, seeded at the first reading and after a gap; out = qm + z, or q + the last correction."""
@@ -149,17 +157,10 @@ class MotorFusion:
             self._all = np.ones(q.size, dtype=np.bool_)
         if self._qm is None:
             return q
-        qf = np.ascontiguousarray(q).reshape(-1)
-        qm = self._qm
-        if type(qm) is not np.ndarray or qm.shape != qf.shape or qm.dtype != np.float64:
-            qm = np.ascontiguousarray(np.broadcast_to(np.asarray(qm, dtype=float), shape)).reshape(-1)
-        fresh = self._all if self._fresh is None else self._fresh
-        if type(fresh) is not np.ndarray or fresh.shape != qf.shape or fresh.dtype != np.bool_:
-            fresh = np.ascontiguousarray(np.broadcast_to(np.asarray(fresh, dtype=np.bool_), shape)).reshape(-1)
-        if dt is None:
-            dtf = self._nominal
-        else:
-            dtf = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=float), shape)).reshape(-1)
+        qf = _flat(q, shape, np.float64)
+        qm = _flat(self._qm, shape, np.float64)
+        fresh = self._all if self._fresh is None else _flat(self._fresh, shape, np.bool_)
+        dtf = self._nominal if dt is None else _flat(dt, shape, np.float64)
         out = np.empty(qf.size)
         self._step(self._z, self._corr, self._w_flat, qf, qm, fresh, dtf, self.period, self.max_gap, out)
         return out.reshape(shape)
