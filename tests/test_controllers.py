@@ -68,8 +68,9 @@ def test_k3hat_regimes():
 def test_k3hat_rises_when_error_grows_and_falls_back():
     c = ctrl("pid_nftsm")
     c.reset(meas([0.0, 0.0]), ref([0.0, 0.0]))
-    for _ in range(200):
-        c.update(meas([-0.05, -0.05]), ref([0.0, 0.0]))
+    tau = np.zeros(2)
+    for _ in range(200):                  # tau_last: the torque applied, i.e. the last command (no limit)
+        tau = c.update(meas([-0.05, -0.05], tau=tau), ref([0.0, 0.0]))
     high = c.internals["k3hat"].copy()
     assert np.all(high > c.p["k3min"] + 0.1)
     for _ in range(3000):
@@ -127,8 +128,9 @@ def test_van_k4_max_stops_the_drift_at_its_bound_and_the_watchdog_sees_a_gain_ab
     free = REGISTRY["van_pid_nftsm"](params_as_arrays(cfg.gains), T, cfg.estimation)
     for c in (bounded, free):
         c.reset(meas([0.0, 0.0]), ref([0.0, 0.0]))
-        for _ in range(400):
-            c.update(meas([-0.2, -0.2], [1.0, 1.0]), ref([0.0, 0.0]))
+        tau = np.zeros(2)
+        for _ in range(400):                  # tau_last: the last command, applied (no limit binds)
+            tau = c.update(meas([-0.2, -0.2], [1.0, 1.0], tau=tau), ref([0.0, 0.0]))
     assert np.array_equal(bounded.k4hat, [3.0, 5.0])
     assert np.all(free.k4hat > [3.0, 5.0])
     assert bounded.gains_out_of_bounds() == [] and free.gains_out_of_bounds() == []

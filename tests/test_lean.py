@@ -22,7 +22,9 @@ CONTROLLERS = ("pid_nftsm_robot", "pid_nftsm", "wang_nftsm", "van_pid_nftsm", "v
 def test_lean_and_numpy_paths_give_the_same_torques_over_a_whole_case1_run(name):
     """Closed loop on the plant, 20 s of case 1, driven by the numpy controller; the lean one is fed
     the same measurement every period (with the TDE lag a CiA 402 drive needs, and now and then a
-    'hold' as across a feedback gap). Every torque and every internal agrees to 1e-12."""
+    'hold' as across a feedback gap). The applied torque is rate-limited to 2 N m per period, which
+    binds in the start transient, so the anti-windup's branches run on both paths. Every torque and
+    every internal agrees to 1e-12."""
     run = load_run(CONFIGS / "runs" / "study_case1.yaml", {"controller": f"../controllers/{name}.yaml"})
     assert run.controller.type == name.removesuffix("_robot")
     T, n = run.loop.period, run.n_joints
@@ -42,6 +44,7 @@ def test_lean_and_numpy_paths_give_the_same_torques_over_a_whole_case1_run(name)
     ref_ctrl.reset(m0, traj.sample(0.0), tau)
     fast.reset(m0, traj.sample(0.0), tau)
     worst, worst_int = 0.0, 0.0
+    limited = 0
     for k in range(int(run.case.duration / T)):
         if k:
             q = plant.measure()[0]
@@ -54,10 +57,12 @@ def test_lean_and_numpy_paths_give_the_same_torques_over_a_whole_case1_run(name)
         worst = max(worst, float(np.abs(tau_ref - tau_fast).max()))
         for key, v in fast.internals.items():
             worst_int = max(worst_int, float(np.abs(np.asarray(ref_ctrl.internals[key]) - v).max()))
-        tau = tau_ref
+        tau = np.clip(tau_ref, tau - 2.0, tau + 2.0)     # the torque applied (what tau_last says next)
+        limited += int(np.any(tau != tau_ref))
         plant.apply(tau)
         plant.advance()
     assert worst <= 1e-12 and worst_int <= 1e-12, (worst, worst_int)
+    assert limited > 0
     assert np.all(np.abs(np.degrees(traj.sample(k * T).q - plant.q[0])) < 5.0)     # it really tracked
 
 

@@ -47,6 +47,25 @@ def sig(x: np.ndarray, a: np.ndarray | float) -> np.ndarray:
     return np.abs(x) ** a * np.sign(x)
 
 
+def limit_direction(tau_cmd: np.ndarray, tau_applied: np.ndarray, band: np.ndarray | float) -> np.ndarray:
+    """+1 / -1 where the last period's command exceeded the torque that was applied (a limit of the
+    safety stage or the actuator bound it) by more than `band`, in the excess's direction; else 0.
+
+    The anti-windup signal of back-calculation (Astrom & Hagglund, Advanced PID Control, ISA 2006,
+    sec. 3.5): the difference between the law's output and the actuator's, here from the applied
+    torque the loop hands back (Measurement.tau_last), so the law needs to know no limit.
+    """
+    x = tau_cmd - tau_applied
+    return np.where(np.abs(x) > band, np.sign(x), 0.0)
+
+
+def integrate(state: np.ndarray, inc: np.ndarray, direction: np.ndarray | float) -> np.ndarray:
+    """Conditional integration (Astrom & Hagglund 2006, sec. 3.5; Astrom & Rundqwist, "Integrator
+    windup and how to avoid it", ACC 1989): state + inc, except where the output was limited and the
+    increment (whose torque has the increment's sign) would push it further into the limit."""
+    return np.where(inc * direction > 0, state, state + inc)
+
+
 def params_as_arrays(gains: Any) -> dict[str, np.ndarray]:
     """A gains dataclass (per-joint tuples) -> dict of float arrays, for the math."""
     out = {}
@@ -74,6 +93,9 @@ class Controller:
     # The adaptive gains with the gain names of their configured bounds (the safety stage's watchdog).
     gain_bounds: ClassVar[dict[str, tuple[str | None, str | None]]] = {}
     _state_names: ClassVar[tuple[str, ...]] = ()
+    # keeps its last output in the state `tau_cmd`, to see from the applied torque whether a limit
+    # bound it (the anti-windup of its integrals and adaptive gain: limit_direction)
+    tracks_command: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -113,6 +135,8 @@ class Controller:
                                                                       if isinstance(v, np.ndarray)))
         self._offset = 0.0
         self._init(shape)
+        if self.tracks_command:
+            self.tau_cmd = np.array(np.broadcast_to(tau0, shape), dtype=float)
         if self.tde is not None:
             self.tde.reset(np.broadcast_to(tau0, shape), np.broadcast_to(meas.qdd, shape))
         self._ready = True
@@ -132,6 +156,8 @@ class Controller:
         if not isinstance(self._offset, float) or self._offset != 0.0:
             tau = tau + self._offset
             self._offset = self._offset * self._offset_decay
+        if self.tracks_command:
+            self.tau_cmd = np.array(tau, dtype=float)
         return tau
 
     @property

@@ -11,7 +11,7 @@ the loop keeps the numpy path (it says so at start-up). tests/test_lean.py holds
 
 Equations as in the numpy classes (Wang et al. 2021): surface (6)-(9), PID manifold (10)-(11),
 reaching law (13) with the gain law (14), control (15)-(16), TDE (18)-(19); Y. Wang's law (27);
-M. Van's (20)-(26).
+M. Van's (20)-(26); the anti-windup of the integral laws (base.limit_direction, base.integrate).
 """
 
 from __future__ import annotations
@@ -103,6 +103,20 @@ def _tde(p, st, j, qdd, tau_last, hold, base):
 
 
 @njit(cache=True, inline="always")
+def _limit_direction(on, cmd, applied, band):
+    """base.limit_direction for one joint: the sign of the last command's excess over the applied
+    torque where a limit bound it (more than band), else 0; 0 with the anti-windup off."""
+    x = cmd - applied
+    return _sgn(x) if on > 0.5 and abs(x) > band else 0.0
+
+
+@njit(cache=True, inline="always")
+def _integrate(state, inc, direction):
+    """base.integrate for one joint (conditional integration)."""
+    return state if inc * direction > 0.0 else state + inc
+
+
+@njit(cache=True, inline="always")
 def _offset(p, st, j, tau):
     """The base class's decaying bumpless offset."""
     off = st[j, S_OFF]
@@ -141,10 +155,11 @@ def _inputs(inp, q, qd, qdd, tau, hold, rq, rdq, rddq):
 
 # ---------------------------------------------------------------- pid_nftsm
 # params after the TDE block:
-#   eta1 eta2 rho1 rho2 delta kp ki kd k1 k2 beta k3min k3max k3mid eps theta varphi lam1 lam2 T
+#   eta1 eta2 rho1 rho2 delta kp ki kd k1 k2 beta k3min k3max k3mid eps theta varphi lam1 lam2
+#   anti_windup windup_band
 PN = ("eta1", "eta2", "rho1", "rho2", "delta", "kp", "ki", "kd", "k1", "k2", "beta", "k3min", "k3max", "k3mid",
-      "eps", "theta", "varphi", "lam1", "lam2")
-PN_STATE = ("int_s", "int_reach", "k3hat")
+      "eps", "theta", "varphi", "lam1", "lam2", "anti_windup", "windup_band")
+PN_STATE = ("int_s", "int_reach", "k3hat", "tau_cmd")
 PN_OUT = ("e", "ed", "s", "s_pid", "k3hat", "nhat", "int_s", "int_reach")
 
 
@@ -159,29 +174,32 @@ def step_pid_nftsm(p, st, inp, out, T):
             p[j, b + 16]
         lam1, lam2 = p[j, b + 17], p[j, b + 18]
         s0 = TDE_HEAD + int(p[j, P_DT]) + int(p[j, P_DQ])
+        lim = _limit_direction(p[j, b + 19], st[j, s0 + 3], inp[j, ITAU], p[j, b + 20])   # anti-windup
         e = inp[j, IRQ] - inp[j, IQ]
         ed = inp[j, IRDQ] - inp[j, IQD]
         edd = inp[j, IRDDQ] - inp[j, IQDD]
         w, wd = _surface(e, ed, eta1, eta2, rho1, rho2, delta, lam1, lam2)
         s = ed + eta1 * e + eta2 * w                                        # (6)
         sd = edd + eta1 * ed + eta2 * wd                                    # (11)
-        int_s = st[j, s0] + T * s
+        int_s = _integrate(st[j, s0], T * s, lim)
         s_pid = kp * s + ki * int_s + kd * sd                               # (10)
         sgn = _sgn(s_pid)
         a = abs(s_pid)
-        k3 = st[j, s0 + 2]                                                  # (14)
+        k3_old = st[j, s0 + 2]                                              # (14)
         d = _sgn(a - theta)
-        if k3 >= hi or k3 <= lo:
-            rate = eps * (a * _sgn(mid - k3))
+        if k3_old >= hi or k3_old <= lo:
+            rate = eps * (a * _sgn(mid - k3_old))
         else:
             rate = eps * ((a if d > 0 else -1.0 / (a + varphi)) * (1.0 if d != 0 else 0.0))
-        k3 = min(max(k3 + T * rate, lo), hi)
+        k3 = min(max(k3_old + T * rate, lo), hi)
+        if lim != 0.0:                                                      # no growth while limited
+            k3 = min(k3, k3_old)
         reach = k1 * s_pid + k2 * a ** beta * sgn + k3 * sgn                # (13)
-        int_reach = st[j, s0 + 1] + T * reach
+        int_reach = _integrate(st[j, s0 + 1], T * reach, lim)
         u = inp[j, IRDDQ] + eta1 * ed + eta2 * wd + (kp * s + ki * int_s + int_reach) / kd   # (16)
         nhat = _tde(p, st, j, inp[j, IQDD], inp[j, ITAU], inp[j, IHOLD], 0)   # (18)
         tau = _offset(p, st, j, p[j, P_MBAR] * u + nhat)                    # (15)
-        st[j, s0], st[j, s0 + 1], st[j, s0 + 2] = int_s, int_reach, k3
+        st[j, s0], st[j, s0 + 1], st[j, s0 + 2], st[j, s0 + 3] = int_s, int_reach, k3, tau
         out[j, 0], out[j, 1], out[j, 2], out[j, 3], out[j, 4] = tau, e, ed, s, s_pid
         out[j, 5], out[j, 6], out[j, 7], out[j, 8] = k3, nhat, int_s, int_reach
 
@@ -210,8 +228,9 @@ def step_wang_nftsm(p, st, inp, out, T):
 
 
 # ---------------------------------------------------------------- van_pid_nftsm (20)-(26)
-VN = ("th1", "th2", "mu1", "mu2", "k1p", "k1i", "k1d", "c", "a", "xi", "ed_floor", "eq26", "k4_max")
-VN_STATE = ("int_s1", "int_sw", "k4hat")
+VN = ("th1", "th2", "mu1", "mu2", "k1p", "k1i", "k1d", "c", "a", "xi", "ed_floor", "eq26", "k4_max",
+      "anti_windup", "windup_band")
+VN_STATE = ("int_s1", "int_sw", "k4hat", "tau_cmd")
 VN_OUT = ("e", "ed", "s1", "s1_pid", "k4hat", "u_hat", "ed_singular", "nhat")
 
 
@@ -224,6 +243,7 @@ def step_van_pid_nftsm(p, st, inp, out, T):
         k1d, c, a_, xi, ed_floor, eq26 = p[j, b + 6], p[j, b + 7], p[j, b + 8], p[j, b + 9], p[j, b + 10], \
             p[j, b + 11]
         s0 = TDE_HEAD + int(p[j, P_DT]) + int(p[j, P_DQ])
+        lim = _limit_direction(p[j, b + 13], st[j, s0 + 3], inp[j, ITAU], p[j, b + 14])   # anti-windup
         e = inp[j, IRQ] - inp[j, IQ]
         ed = inp[j, IRDQ] - inp[j, IQD]
         edd = inp[j, IRDDQ] - inp[j, IQDD]
@@ -233,19 +253,21 @@ def step_van_pid_nftsm(p, st, inp, out, T):
         ged = aed ** (th2 - 1.0)
         s1 = e + mu1 * ge * e + mu2 * aed ** th2 * _sgn(ed)                 # (20)
         s1d = ed + mu1 * th1 * ge * ed + mu2 * th2 * ged * edd              # (21)
-        int_s1 = st[j, s0] + T * s1
+        int_s1 = _integrate(st[j, s0], T * s1, lim)
         s1_pid = k1p * s1 + k1i * int_s1 + k1d * s1d                        # (21)
         rate = abs(s1_pid) / c                                              # (23)
         if eq26 > 0.5 and abs(s1_pid) < xi:                                 # (26)
             rate = 0.0
+        if lim != 0.0:                                                      # frozen while limited
+            rate = 0.0
         k4 = min(st[j, s0 + 2] + T * rate, p[j, b + 12])
-        int_sw = st[j, s0 + 1] + T * (k4 + a_) * _sgn(s1_pid)              # (22)
+        int_sw = _integrate(st[j, s0 + 1], T * (k4 + a_) * _sgn(s1_pid), lim)   # (22)
         sing = aed_f ** (1.0 - th2)
         u_hat = sing / (mu2 * th2 * k1d) * (k1p * s1 + k1i * int_s1 + int_sw)
         u1 = inp[j, IRDDQ] + (1.0 + mu1 * th1 * ge) * aed ** (2.0 - th2) * _sgn(ed) / (mu2 * th2) + u_hat   # (25)
         nhat = _tde(p, st, j, inp[j, IQDD], inp[j, ITAU], inp[j, IHOLD], 0)
         tau = _offset(p, st, j, p[j, P_MBAR] * u1 + nhat)                   # (24)
-        st[j, s0], st[j, s0 + 1], st[j, s0 + 2] = int_s1, int_sw, k4
+        st[j, s0], st[j, s0 + 1], st[j, s0 + 2], st[j, s0 + 3] = int_s1, int_sw, k4, tau
         out[j, 0], out[j, 1], out[j, 2], out[j, 3], out[j, 4] = tau, e, ed, s1, s1_pid
         out[j, 5], out[j, 6], out[j, 7], out[j, 8] = k4, u_hat, sing, nhat
 

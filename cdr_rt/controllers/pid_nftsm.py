@@ -1,6 +1,21 @@
 """The proposed control: TDE + PID-NFTSM manifold + combined adaptive reaching law.
 
-Wang et al. 2021, eqs (6)-(19) with the bounded adaptive gain (14).
+Wang et al. 2021, eqs (6)-(19) with the bounded adaptive gain (14), and an anti-windup the paper
+(which has no actuator limit) does not need but a robot with torque and torque-rate limits does:
+
+- TDE (18) pairs the acceleration with the torque that was applied, after the safety stage's clamp
+  and rate limit (the loop passes that torque as Measurement.tau_last), as Chang & Park
+  ("On improving time-delay control under certain hard nonlinearities", Mechatronics 13, 2003)
+  prescribe for TDC under saturation: TDE is then incremental in the applied torque and does not
+  wind up itself.
+- The two integrals of (10) and (16) (of s and of the reaching law) integrate conditionally
+  (Astrom & Hagglund, Advanced PID Control, 2006, sec. 3.5): while the last command was limited,
+  an increment that would push the torque further into the limit is skipped.
+- The adaptive gain (14) does not grow while the output is limited (it may shrink): adaptation
+  frozen under input saturation, as in Karason & Annaswamy ("Adaptive control in the presence of
+  input constraints", IEEE TAC 39(11), 1994); a growing k3hat would only feed the windup.
+
+Where no limit binds, the applied torque is the command bit for bit and the law is the paper's.
 """
 
 from __future__ import annotations
@@ -9,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..schema import Vec, in_range, positive, spec
-from .base import Controller, Measurement, Reference
+from ..schema import Vec, in_range, nonneg, positive, spec
+from .base import Controller, Measurement, Reference, integrate, limit_direction
 from .nftsm import lambdas, surface
 
 
@@ -34,6 +49,11 @@ class PidNftsmGains:
     theta: Vec = spec(0.5, positive(), doc="Theta, the band of |sPID| where k3hat shrinks (eq 14)")
     varphi: Vec = spec(0.01, positive(), doc="keeps the shrink rate finite as sPID -> 0 (eq 14)")
     mbar: Vec = spec(0.15, positive(), doc="Mbar, the TDE inertia gain (eq 15) [kg m^2]")
+    anti_windup: bool = spec(True, doc="conditional integration of (10), (16) and no growth of k3hat (14) while "
+                                       "the applied torque differs from the command (a limit binds)")
+    windup_band: Vec = spec(1e-9, nonneg(), doc="excess of command over applied torque [N m] below which the "
+                                                 "output counts as unlimited (raise it above half an actuator's "
+                                                 "torque step where one rounds the torque)")
 
     def check(self, err) -> None:
         if any(lo >= hi for lo, hi in zip(*_bcast(self.k3min, self.k3max))):
@@ -57,9 +77,11 @@ class PidNftsm(Controller):
     sliding_variable = "s_pid"
     Gains = PidNftsmGains
     gain_bounds = {"k3hat": ("k3min", "k3max")}
-    _state_names = ("int_s", "int_reach", "k3hat")
+    _state_names = ("int_s", "int_reach", "k3hat", "tau_cmd")
+    tracks_command = True
     int_s: np.ndarray
     int_reach: np.ndarray
+    tau_cmd: np.ndarray
 
     def __init__(self, params, period, estimation=None, bumpless_time=0.05, torque_lag=0):
         super().__init__(params, period, estimation, bumpless_time, torque_lag)
@@ -82,13 +104,15 @@ class PidNftsm(Controller):
         w, wd, _ = surface(e, ed, p["eta1"], p["eta2"], p["rho1"], p["rho2"], p["delta"], p["lam1"], p["lam2"])
         s = ed + p["eta1"] * e + p["eta2"] * w                                    # (6)
         sd = edd + p["eta1"] * ed + p["eta2"] * wd                                # (11)
-        self.int_s = self.int_s + T * s
+        lim = limit_direction(self.tau_cmd, m.tau_last, p["windup_band"]) if p["anti_windup"] else 0.0
+        self.int_s = integrate(self.int_s, T * s, lim)
         s_pid = p["kp"] * s + p["ki"] * self.int_s + p["kd"] * sd                 # (10)
         sgn = np.sign(s_pid)
         a = np.abs(s_pid)
-        self.k3hat = self._adapt(self.k3hat, a)                                   # (14)
+        k3 = self._adapt(self.k3hat, a)                                           # (14)
+        self.k3hat = np.where(lim != 0, np.minimum(k3, self.k3hat), k3)
         reach = p["k1"] * s_pid + p["k2"] * a ** p["beta"] * sgn + self.k3hat * sgn  # (13)
-        self.int_reach = self.int_reach + T * reach
+        self.int_reach = integrate(self.int_reach, T * reach, lim)
         u = r.ddq + p["eta1"] * ed + p["eta2"] * wd + (p["kp"] * s + p["ki"] * self.int_s
                                                        + self.int_reach) / p["kd"]  # (16)
         assert self.tde is not None           # uses_tde: made in __init__

@@ -1,4 +1,9 @@
-"""M. Van's PID-NFTSM in the paper's model-free form, eqs (20)-(25), with (23) or (26)."""
+"""M. Van's PID-NFTSM in the paper's model-free form, eqs (20)-(25), with (23) or (26).
+
+With the anti-windup of the proposed law (pid_nftsm's docstring, base.limit_direction): the
+integrals of (21) and (22) integrate conditionally and k4hat (23)/(26) does not grow while a limit
+binds the applied torque.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,7 @@ from typing import Literal
 import numpy as np
 
 from ..schema import Vec, in_range, nonneg, positive, spec
-from .base import Controller, Measurement, Reference
+from .base import Controller, Measurement, Reference, integrate, limit_direction
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,10 @@ class VanPidNftsmGains:
     ed_floor: Vec = spec(1e-6, positive(),
                          doc="|ed| floor [rad/s] that keeps |ed|^(1-th2) of eq (25) finite at ed = 0")
     mbar: Vec = spec(0.15, positive(), doc="Mbar [kg m^2]")
+    anti_windup: bool = spec(True, doc="conditional integration of (21), (22) and no growth of k4hat while the "
+                                       "applied torque differs from the command (a limit binds)")
+    windup_band: Vec = spec(1e-9, nonneg(), doc="excess of command over applied torque [N m] below which the "
+                                                 "output counts as unlimited")
 
     def check(self, err) -> None:
         t1, t2 = self.th1, self.th2
@@ -52,9 +61,11 @@ class VanPidNftsm(Controller):
     gain_bounds = {"k4hat": (None, "k4_max")}
     sliding_variable = "s1_pid"
     Gains = VanPidNftsmGains
-    _state_names = ("int_s1", "int_sw", "k4hat")
+    _state_names = ("int_s1", "int_sw", "k4hat", "tau_cmd")
+    tracks_command = True
     int_s1: np.ndarray
     int_sw: np.ndarray
+    tau_cmd: np.ndarray
 
     def _init(self, shape):
         super()._init(shape)
@@ -74,13 +85,15 @@ class VanPidNftsm(Controller):
         ged = aed ** (p["th2"] - 1.0)                                      # |ed|^(th2-1), 0 at ed = 0
         s1 = e + p["mu1"] * ge * e + p["mu2"] * aed ** p["th2"] * np.sign(ed)          # (20)
         s1d = ed + p["mu1"] * p["th1"] * ge * ed + p["mu2"] * p["th2"] * ged * edd     # (21)
-        self.int_s1 = self.int_s1 + T * s1
+        lim = limit_direction(self.tau_cmd, m.tau_last, p["windup_band"]) if p["anti_windup"] else 0.0
+        self.int_s1 = integrate(self.int_s1, T * s1, lim)
         s1_pid = p["k1p"] * s1 + p["k1i"] * self.int_s1 + p["k1d"] * s1d               # (21)
         rate = np.abs(s1_pid) / p["c"]                                                 # (23)
         if p["adaptation"] == "eq26":
             rate = np.where(np.abs(s1_pid) < p["xi"], 0.0, rate)                       # (26)
+        rate = np.where(lim != 0, 0.0, rate)                                           # frozen while limited
         self.k4hat = np.minimum(self.k4hat + T * rate, p["k4_max"])
-        self.int_sw = self.int_sw + T * (self.k4hat + p["a"]) * np.sign(s1_pid)        # (22)
+        self.int_sw = integrate(self.int_sw, T * (self.k4hat + p["a"]) * np.sign(s1_pid), lim)  # (22)
         sing = aed_f ** (1.0 - p["th2"])                                               # |ed|^(1-th2)
         u_hat = sing / (p["mu2"] * p["th2"] * p["k1d"]) * (p["k1p"] * s1 + p["k1i"] * self.int_s1
                                                           + self.int_sw)
