@@ -22,18 +22,19 @@ SHIPPED = {"cia402": "paper_2dof", "mit": "paper_2dof_mit", "odrive": "paper_2do
 _channels = itertools.count()
 
 
-def robot_file(folder: Path, protocol: str = "cia402", name: str = "robot", edits: tuple = ()) -> Path:
+def robot_file(folder: Path, protocol: str = "cia402", name: str = "robot", edits: tuple = (),
+               ideal: bool = False) -> Path:
     """A copy of the shipped robot of that protocol in `folder`, on a channel of its own (a SimRobot a
     test elsewhere left registered cannot answer for it), with text edits (old, new) applied once each.
 
-    The copy has the paper's ideal sensor, not the shipped robots' 17-bit joint encoder: the bring-up
-    fits (jog, identify) differentiate the position twice and are not yet built for a quantised one
-    (measured: the jog's gear-ratio estimate 7 % off on the shoulder, 23 % on a wrong-gear robot)."""
+    The copy keeps the shipped robots' 17-bit joint encoder; `ideal`: the paper's ideal sensor instead."""
     ship = SHIPPED[protocol]
     text = (CONFIGS / "robots" / f"{ship}.yaml").read_text()
-    ideal = "    bits: null\n"
-    text = re.sub(r"(?m)^    bits: 17 .*\n(?:^ {30}#.*\n)?", ideal, text, count=1)
-    assert ideal in text, ship
+    if ideal:
+        text = re.sub(r"(?m)^    bits: 17 .*\n(?:^ {30}#.*\n)?", "    bits: null\n", text, count=1)
+        assert "    bits: null\n" in text, ship
+    else:
+        assert re.search(r"(?m)^    bits: 17 ", text), ship
     channel = f"bringup-{protocol}-{next(_channels)}"
     text = text.replace(f"channel: {ship.replace('_', '-')}", f"channel: {channel}")
     for old, new in edits:

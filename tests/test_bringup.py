@@ -4,6 +4,7 @@ the true robot file, the tools from a wrong one) and the identification's inerti
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from cdr_rt.bringup import model
-from cdr_rt.bringup.identify import identify
+from cdr_rt.bringup.identify import RECOMMEND, identify
 from cdr_rt.bringup.jog import jog
 from cdr_rt.bringup.probe import clear_errors, inspect
 from cdr_rt.bringup.rig import BringupRefused, PoseReference, Rig, hold_estimation
@@ -22,7 +23,7 @@ from cdr_rt.calibration import calibration_path, load_calibration
 from cdr_rt.cli import main
 from cdr_rt.config import load_run, load_section, to_plain
 from cdr_rt.launch import launch
-from cdr_rt.margin import study_equivalent
+from cdr_rt.margin import margin, study_equivalent
 from cdr_rt.study import with_overrides
 from drivers.base import Units
 
@@ -134,7 +135,7 @@ def test_after_zeroing_the_reported_angle_is_the_plants(tmp_path, protocol, meth
                    "odrive": lambda tw: tw.position_offset}[protocol]
         assert all((changed(tw) != 0) == (method == "drive") for tw in sim.twins)
         with Rig.open(path, lockstep=True) as rig:
-            tol = 2 * max(step) + 1e-6
+            tol = 2 * max(step) + 2 * math.pi / 2 ** 17 + 1e-6          # the drive's step, the 17-bit encoder's
             assert np.allclose(rig.positions(), sim.q, atol=tol)
             log = rig.move([], PoseReference, 0.05, rig.hold_controller("pid"))      # nothing enabled
             assert log.fault is None and np.allclose(log.q[-1], sim.q, atol=tol)
@@ -163,8 +164,11 @@ JOG_CASES = {
 @pytest.mark.parametrize("protocol,case", [("cia402", "right"), ("cia402", "direction"), ("cia402", "gear_ratio"),
                                            ("mit", "direction"), ("odrive", "gear_ratio")])
 def test_jog_catches_a_wrong_direction_or_gear_ratio(tmp_path, protocol, case):
-    """The simulator keeps the true robot; the tool runs from a robot file with the shoulder's direction
-    reversed or its gear ratio halved."""
+    """The simulator keeps the true robot (the shipped one: a 17-bit joint encoder); the tool runs from a
+    robot file with the shoulder's direction reversed or its gear ratio halved. Besides the verdicts, the
+    fit itself against the plant's true values, in the loop's frame (a gear ratio r times the file's
+    shows the inertia J / r^2 and the Coulomb friction Fc / r): inertia within 5 % (measured 1.7-2.6 %),
+    Coulomb friction within 15 % (measured 0-8 %)."""
     true = robot_file(tmp_path, protocol)
     edits = JOG_CASES[case]
     if protocol == "mit":
@@ -183,14 +187,20 @@ def test_jog_catches_a_wrong_direction_or_gear_ratio(tmp_path, protocol, case):
     shoulder = load_section("robot", wrong).joints[0]
     assert 0 < res.max_torque <= res.torque_limit == pytest.approx(0.2 * shoulder.limits.torque)  # a fifth of it
     cfg = shoulder.driver
+    r = 2.0 if case == "gear_ratio" else 1.0
+    true_plant = load_section("robot", true).plant
+    assert abs(res.fit.inertia * r ** 2 / res.model_inertia - 1) < 0.05, res.text()   # the file's model is the truth's
+    assert abs(res.fit.coulomb * r / true_plant.friction.coulomb[0] - 1) < 0.15, res.text()
+    assert res.fit.window == 81 and 5.0 < res.fit.bandwidth_hz < 15.0 and "smoothed over 81 samples" in res.text()
     if case == "right":
-        assert res.ok and res.fixes == [] and res.sign == 1 and abs(res.ratio - 1) < 0.05, res.text()
+        assert res.ok and res.fixes == [] and res.sign == 1 and abs(res.ratio - 1) < 0.03, res.text()
+        assert abs(res.fit.offset / res.model_gravity - 1) < 0.05, res.text()          # the holding torque
     elif case == "direction":
         assert res.sign == -1 and not res.ok
         assert res.fixes == ["driver.direction of joint shoulder: -1 -> 1 (the joint moves against its positive "
                              "direction: the holding torque has the opposite sign of the model's gravity)"]
     else:
-        assert res.sign == 1 and abs(res.ratio - 2.0) < 0.1 and len(res.fixes) == 1, res.text()
+        assert res.sign == 1 and abs(res.ratio - 2.0) < 0.06 and len(res.fixes) == 1, res.text()
         fix = res.fixes[0]
         assert fix.startswith(f"driver.gear_ratio of joint shoulder: {cfg.gear_ratio:g} -> ")
         assert abs(float(fix.split(" -> ")[1].split()[0]) / (2 * cfg.gear_ratio) - 1) < 0.05
@@ -226,10 +236,13 @@ def _case1_rms(run, mbars: list[list[float]], seconds: float) -> list[dict]:
 
 
 def test_identify_finds_the_plants_inertia_and_an_mbar_that_runs_case_1(tmp_path):
-    """The robot file's motor inertias are half the truth (a guess); identification on the simulator
-    finds the effective inertia I + M_ii(q) within 15 %, corrects the model, and its recommended Mbar
-    runs case 1 through the CAN loop in lockstep with the robot's estimation pipeline, with RMS within
-    2x of the best Mbar of a sweep."""
+    """The robot file's motor inertias are half the truth (a guess); identification on the simulator of
+    the shipped robot (a 17-bit joint encoder) finds, against the plant's true values: the effective
+    inertia I + M_ii(q) within 5 % (measured -2.7 / -0.4 %), the viscous damping Dm + Fv within 10 %
+    (2 / 5 %), the Coulomb friction within 10 % (2 / 2 %), the motor inertia of the corrected model
+    within 10 % (-4.8 / -0.5 %), and an Mbar within 10 % of the one the same margin rule gives on the
+    true plant (-5.7 / 0 %). Its recommended Mbar runs case 1 through the CAN loop in lockstep with the
+    robot's estimation pipeline, with RMS within 2x of the best Mbar of a sweep."""
     true = robot_file(tmp_path)
     wrong = variant(true, "wrong", (("inertia: [0.5, 0.2]", "inertia: [0.25, 0.1]"),))
     plant = load_section("robot", true).plant
@@ -240,8 +253,16 @@ def test_identify_finds_the_plants_inertia_and_an_mbar_that_runs_case_1(tmp_path
     assert not res.aborted and res.recommended is not None, res.text()
     truth = model.effective_inertia(plant, 2, q)
     got = np.array([j.fit.inertia for j in res.joints])
-    assert np.all(np.abs(got / truth - 1) < 0.15), (got, truth)
-    assert np.allclose(res.model_run.robot.plant.motor.inertia, plant.motor.inertia, rtol=0.15)
+    assert np.all(np.abs(got / truth - 1) < 0.05), (got, truth)
+    damping = np.array([j.fit.damping for j in res.joints])
+    assert np.all(np.abs(damping / model.damping(plant) - 1) < 0.10), (damping, model.damping(plant))
+    coulomb = np.array([j.fit.coulomb for j in res.joints])
+    assert np.all(np.abs(coulomb / np.array(plant.friction.coulomb) - 1) < 0.10), (coulomb, plant.friction.coulomb)
+    assert np.allclose(res.model_run.robot.plant.motor.inertia, plant.motor.inertia, rtol=0.10)
+    on_truth = margin(dataclasses.replace(res.model_run, robot=dataclasses.replace(res.model_run.robot, plant=plant)),
+                      duration=3.0, delays=False)
+    true_mbar = RECOMMEND * np.array([m.mbar_max for m in on_truth.joints])
+    assert np.all(np.abs(np.array(res.recommended) / true_mbar - 1) < 0.10), (res.recommended, true_mbar)
     for j in res.joints:                                # the band stays below a fifth of the cable resonance
         assert j.band_hz[1] <= 0.2 * j.cable_hz + 1e-9 and j.fit.r2 > 0.99
     tuned = load_section("controller", out, 2)

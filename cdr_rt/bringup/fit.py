@@ -6,10 +6,25 @@ Per joint, with the other joints held still, the torque at the joint is
 
 J the effective inertia (cdr_rt.bringup.model), B the viscous damping (motor Dm plus link Fv),
 Fc the Coulomb friction, K the local slope of gravity at the pose and c the torque that holds
-the pose (gravity at q0). Offline, so the derivatives are non-causal: a Savitzky-Golay smoother
-(a cubic fitted over a centred window) smooths the position, and the same window smooths
-the torque, and the derivatives are central differences of the smoothed position: the filter
-changes every term of the (linear) equation alike and biases none.
+the pose (gravity at q0).
+
+The derivatives. Offline, so the filter is non-causal: both sides of the (linear) equation are
+convolved with the same smooth kernel phi, and qd, qdd are central differences of the smoothed
+position, i.e. the position convolved with phi' and phi'' (to O(T^2)): the modulating-function
+method (Shinbrot, "On the analysis of linear and nonlinear systems", Trans. ASME 79, 1957;
+Preisig & Rippin, "Theory and application of the modulating function method", Comput. Chem. Eng.
+17(1), 1993), in which the derivatives fall on the kernel, not on the samples. Every term is
+filtered alike, so none is biased. The kernel is a Hann window (a raised cosine): it and its
+slope vanish at its ends, so phi'' has no edge spikes and an encoder's quantisation (a 17-bit
+step is 48 urad, 48 rad/s^2 in a raw second difference at 1 kHz) is averaged away instead of
+differentiated. A Savitzky-Golay smoother (a polynomial fitted over the window) does not do
+this: its kernel jumps at its ends, the second difference of that jump passes the quantisation
+noise into the acceleration regressor, and least squares with a noisy regressor underestimates
+its coefficient (the errors-in-variables attenuation): the inertia came out 13-34 % low on the
+shipped 17-bit encoder. The window (WINDOW_S, 81 ms: -3 dB at 8.8 Hz) passes the jog's motion
+and most of identify's chirp (its 10 Hz top at -4 dB: less information there, no bias); a wider
+one lets the friction and damping terms drift, a narrower one passes more quantisation (docs/
+bringup.md has the comparison). The fit reports the width and its -3 dB frequency.
 
 The torque the loop sends acts later than the sample it was computed from (the drive applies it
 at the next SYNC, or when the command arrives): the fit tries delays of a fraction of a period
@@ -26,37 +41,41 @@ from dataclasses import dataclass
 
 import numpy as np
 
-WINDOW = 41                     # samples of the Savitzky-Golay window (41 ms at 1 kHz)
-ORDER = 3
+WINDOW_S = 0.081                # [s]: the smoothing kernel's width
+WINDOW = 81                     # its samples at 1 kHz (window_samples)
 STILL = 0.005                   # [rad/s]: slower than this, friction is not Fc sgn(qd)
 PARAMS = ("inertia", "damping", "coulomb", "stiffness", "offset")
 
 
-def savgol_kernels(window: int = WINDOW, order: int = ORDER) -> np.ndarray:
-    """(order+1, window) kernels: row d gives the d-th derivative at the window's centre times d!
-    per sample^d (the least-squares polynomial's coefficient)."""
-    if window % 2 == 0 or window <= order:
-        raise ValueError(f"window must be odd and longer than the order, got {window}, {order}")
-    h = window // 2
-    x = np.arange(-h, h + 1, dtype=float)
-    a = np.vander(x, order + 1, increasing=True)
-    return np.linalg.pinv(a) * np.array([math.factorial(d) for d in range(order + 1)])[:, None]
+def window_samples(period: float) -> int:
+    """The kernel's width in samples at this period (odd, at least 7)."""
+    return max(7, int(round(WINDOW_S / period)) | 1)
 
 
-def derivatives(x: np.ndarray, period: float, window: int = WINDOW, order: int = ORDER
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x smoothed (the Savitzky-Golay smoother), and that smoothed signal's first and second central
-    differences, at samples h+1..K-h-2 (h = window // 2).
+def kernel(window: int = WINDOW) -> np.ndarray:
+    """The smoothing kernel: a Hann window of `window` samples (its zero end points left out), unit gain."""
+    if window % 2 == 0 or window < 3:
+        raise ValueError(f"window must be odd and at least 3 samples, got {window}")
+    k = np.hanning(window + 2)[1:-1]
+    return k / k.sum()
 
-    The derivatives are of the smoothed signal, not the Savitzky-Golay derivative kernels: those
-    have other frequency responses than the smoother, and a fit of the smoothed torque against
-    them would be biased by the ratio (tens of % at a tenth of the window's frequency)."""
-    xs = smooth(x, window, order)
+
+def bandwidth_hz(window: int, period: float) -> float:
+    """The kernel's -3 dB frequency [Hz] (what a fit with it sees of the motion)."""
+    f = np.fft.rfftfreq(1 << 16, period)
+    gain = np.abs(np.fft.rfft(kernel(window), 1 << 16))
+    return float(f[np.argmax(gain < 1 / math.sqrt(2))])
+
+
+def derivatives(x: np.ndarray, period: float, window: int = WINDOW) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x smoothed (the kernel), and that smoothed signal's first and second central differences, at
+    samples h+1..K-h-2 (h = window // 2): x convolved with the kernel and (to O(T^2)) its derivatives."""
+    xs = smooth(x, window)
     return (xs[1:-1], (xs[2:] - xs[:-2]) / (2 * period), (xs[2:] - 2 * xs[1:-1] + xs[:-2]) / period ** 2)
 
 
-def smooth(x: np.ndarray, window: int = WINDOW, order: int = ORDER) -> np.ndarray:
-    return np.correlate(np.asarray(x, dtype=float), savgol_kernels(window, order)[0], "valid")
+def smooth(x: np.ndarray, window: int = WINDOW) -> np.ndarray:
+    return np.correlate(np.asarray(x, dtype=float), kernel(window), "valid")
 
 
 def delayed(x: np.ndarray, lag: float) -> np.ndarray:
@@ -78,6 +97,8 @@ class JointFit:
     lag: float              # periods between the torque sent and the torque acting
     r2: float               # share of the torque's variance the model explains
     samples: int
+    window: int = WINDOW    # the smoothing kernel's width [samples]
+    bandwidth_hz: float = math.nan   # its -3 dB frequency: the fit sees the motion below it
 
     def se(self, name: str) -> float:
         return self.stderr[PARAMS.index(name)]
@@ -85,12 +106,13 @@ class JointFit:
     def as_dict(self) -> dict:
         d = {p: getattr(self, p) for p in PARAMS}
         d.update({f"{p}_stderr": s for p, s in zip(PARAMS, self.stderr, strict=True)})
-        d.update(lag_periods=self.lag, r2=self.r2, samples=self.samples)
+        d.update(lag_periods=self.lag, r2=self.r2, samples=self.samples, window_samples=self.window,
+                 bandwidth_hz=self.bandwidth_hz)
         return d
 
 
 def fit_joint(q: np.ndarray, tau: np.ndarray, period: float, q0: float, valid: np.ndarray | None = None,
-              lags: np.ndarray | None = None, window: int = WINDOW, friction_scale: float = 0.0,
+              lags: np.ndarray | None = None, window: int | None = None, friction_scale: float = 0.0,
               still: float = STILL, drift: int = 2) -> JointFit:
     """Fit tau = J qdd + B qd + Fc sgn(qd) + K (q - q0) + c to one joint's samples (one per period).
 
@@ -98,7 +120,9 @@ def fit_joint(q: np.ndarray, tau: np.ndarray, period: float, q0: float, valid: n
     friction model) instead of the sign, which matters where the largest accelerations come at
     velocity reversals (a jog). `drift` adds a polynomial in time of that degree beyond the constant
     (nuisance terms, not reported): a torque that varies slowly over the record, such as an external
-    disturbance or the other joints' slow settling, is not mistaken for friction or damping."""
+    disturbance or the other joints' slow settling, is not mistaken for friction or damping.
+    window: the kernel's width in samples (default: WINDOW_S at this period)."""
+    window = window_samples(period) if window is None else window
     q = np.asarray(q, dtype=float)
     tau = np.asarray(tau, dtype=float)
     if len(q) != len(tau) or len(q) < 3 * window:
@@ -134,7 +158,9 @@ def fit_joint(q: np.ndarray, tau: np.ndarray, period: float, q0: float, valid: n
     se = tuple(float(s) for s in np.sqrt(np.maximum(np.diag(cov), 0.0)))
     tss = float(np.sum((y - y.mean()) ** 2))
     j, b, fc, k, c = (float(v) for v in theta[:5])
-    return JointFit(j, b, fc, k, c, stderr=se[:5], lag=lag, r2=1.0 - rss / tss if tss > 0 else 0.0, samples=int(n))
+    return JointFit(j, b, fc, k, c, stderr=se[:5], lag=lag, r2=1.0 - rss / tss if tss > 0 else 0.0, samples=int(n),
+                    window=window, bandwidth_hz=bandwidth_hz(window, period))
 
 
-__all__ = ["JointFit", "PARAMS", "STILL", "WINDOW", "delayed", "derivatives", "fit_joint", "savgol_kernels", "smooth"]
+__all__ = ["JointFit", "PARAMS", "STILL", "WINDOW", "WINDOW_S", "bandwidth_hz", "delayed", "derivatives", "fit_joint",
+           "kernel", "smooth", "window_samples"]

@@ -103,7 +103,8 @@ class JointIdentification:
             f"  Coulomb friction  {f.coulomb:.3g} N m, holding torque {f.offset:.3g} N m, gravity slope "
             f"{f.stiffness:.3g} N m/rad",
             f"  fit: R^2 {f.r2:.4f} over {f.samples} samples, torque acting {f.lag:g} periods after it is sent; band "
-            f"top {self.band_hz[1]:.3g} Hz vs the model's cable resonance {self.cable_hz:.1f} Hz"])
+            f"top {self.band_hz[1]:.3g} Hz vs the model's cable resonance {self.cable_hz:.1f} Hz; both sides "
+            f"smoothed over {f.window} samples (-3 dB at {f.bandwidth_hz:.3g} Hz)"])
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "fit"}

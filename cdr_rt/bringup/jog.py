@@ -33,7 +33,7 @@ import numpy as np
 
 from ..controllers import Reference
 from . import model
-from .fit import WINDOW, JointFit, fit_joint
+from .fit import JointFit, fit_joint, window_samples
 from .rig import BringupRefused, MotionLog, Rig, model_plant
 
 SETTLE = 0.5                 # [s] held before and after the moves
@@ -109,7 +109,8 @@ class JogResult:
             f = self.fit
             lines.append(f"  fit: inertia {f.inertia:.4g} kg m^2 (model {self.model_inertia:.4g}), holding torque "
                          f"{f.offset:.3f} N m (model gravity {self.model_gravity:.3f}), friction {f.coulomb:.3f} N m, "
-                         f"R^2 {f.r2:.3f}, torque lag {f.lag:g} periods")
+                         f"R^2 {f.r2:.3f}, torque lag {f.lag:g} periods, smoothed over {f.window} samples "
+                         f"(-3 dB at {f.bandwidth_hz:.3g} Hz)")
         pm = {True: "yes", False: "NO: the drive's torque and position polarities disagree", None: "not measured"}
         lines.append(f"  positive torque gives positive motion: {pm[self.positive_motion]}")
         if self.sign is None or self.fit is None:
@@ -152,7 +153,7 @@ def evaluate(rig: Rig, i: int, log: MotionLog, amplitude: float, tolerance: floa
                     cfg.gear_ratio, cpd, unit, torque_limit,
                     float(np.nanmax(np.abs(log.tau[:, i]))) if len(log.tau) else 0.0)
     # a jog the safety stage cut short (a runaway) leaves a short record: fit it with a shorter window
-    window = min(WINDOW, max(7, (len(log.q) // 4) | 1))
+    window = min(window_samples(log.period), max(7, (len(log.q) // 4) | 1))
     q, tau, valid = log.series(i)
     try:
         fit = fit_joint(q, tau, log.period, q0[i], valid=valid, window=window,
