@@ -183,7 +183,7 @@ def test_a_wrong_position_source_names_the_file_line_and_key():
 
 
 def test_inspect_shows_both_encoders_and_zero_homes_the_one_the_position_comes_from(tmp_path):
-    path = robot_file(tmp_path)                         # joint encoder as the position, the ideal sensor
+    path = robot_file(tmp_path)                         # joint encoder as the position
     with true_robot(path, pose_deg=(12.0, -25.0), zero_offsets=(0.2, -0.3)) as sim:
         deflection = np.degrees(sim.plant.phi[0] - sim.plant.q[0])      # the cable holds the arm up
         assert np.all(np.abs(deflection) > 0.005)
@@ -193,9 +193,10 @@ def test_inspect_shows_both_encoders_and_zero_homes_the_one_the_position_comes_f
         with Rig.open(path, lockstep=True) as rig:                   # the calibration loaded
             after = inspect(rig, listen=0.05, scan=False)
         step = math.degrees(2 * math.pi / (CPR * 10))
+        both = 2 * step + math.degrees(JOINT_STEP)          # each encoder's quantisation (a 17-bit joint encoder)
         for i, rep in enumerate(before.joints):
             enc = rep.encoders_deg
-            assert enc["motor - joint"] == pytest.approx(deflection[i], abs=2 * step)
+            assert enc["motor - joint"] == pytest.approx(deflection[i], abs=both)
             assert rep.position_deg == enc["joint encoder 0x60E4:1"]
             check = next(c.detail for c in rep.checks if c.what == "encoders")
             assert "position from joint_encoder (0x60E4:1)" in check
@@ -220,7 +221,7 @@ def test_an_offset_zero_on_the_motor_encoder_leaves_the_joint_encoder_and_says_s
         for j, d in zip(res.joints, deflection, strict=True):
             assert "position from the motor encoder 0x6064; the joint encoder 0x60E4:1 keeps the drive's zero" in j.how
             said = float(re.search(r"motor - joint (-?[0-9.]+) deg here", j.how).group(1))
-            assert said == pytest.approx(d, abs=2e-4)             # two increments of 0x6064 at the joint
+            assert said == pytest.approx(d, abs=2e-4 + math.degrees(JOINT_STEP))    # both encoders' quantisation
         assert all(tw.joint_origin == tw.position_origin == 0 for tw in sim.twins)
 
 
