@@ -35,10 +35,12 @@ class EstimateStage:
         self.torque_lag = torque_lag
         self.acts_at_sync = acts_at_sync      # the command acts at the next SYNC, not on arrival
         # a sample the loop's own frame triggers (an MIT reply, a TPDO after the SYNC the loop sends) is
-        # stamped at its instant: two of them close together after a late wake are that close. A sample
-        # on a clock of its own (a periodic SYNC, a drive's timer) read in a burst is a period apart
-        # whatever its receive stamps say.
-        self.min_spacing = 0.05 if (not acts_at_sync and torque_lag > 0) else 0.5
+        # stamped at its instant: two of them close together after a late wake are that close, and its
+        # instant moves with the loop's wake and compute time. A sample on a clock of its own (a
+        # periodic SYNC, a drive's timer) belongs to its cycle's time: read in a burst, such samples are
+        # a period apart whatever their receive stamps say.
+        self.triggered = not acts_at_sync and torque_lag > 0
+        self.min_spacing = 0.05 if self.triggered else 0.5
         self.cfg = self._lagged(cfg)
         self.gap = self.cfg.max_gap_periods * period
         self.est = make_estimator(self.cfg, period, mbar=mbar)
@@ -85,13 +87,15 @@ class EstimateStage:
             return LawInputs(self.torque_lag * self.T)
         return LawInputs(0.0, on_arrival=True, max_lead=(self.torque_lag + 1) * self.T)
 
-    def law_inputs(self, rec: CycleRecord, now: float):
+    def law_inputs(self, rec: CycleRecord, now: float, t_ref: float | None = None):
         """(q, reference) for the law: at the instant its torque acts where `estimation.predict` says so,
-        else the sample's own (rec.q, rec.ref, which the metrics and the safety stage keep)."""
+        else the sample's own (rec.q, rec.ref, which the metrics and the safety stage keep). `now` (the
+        command's instant) and `t_ref` (the instant of the cycle's time rec.t, at which rec.ref is
+        sampled) are on the samples' stamp clock."""
         law = self.law
         if not law.active:
             return rec.q, rec.ref
-        return law(self.est, rec.q, rec.qd, rec.qdd, rec.ref, rec.dt, rec.stamp, now)
+        return law(self.est, rec.q, rec.qd, rec.qdd, rec.ref, rec.dt, rec.stamp, now, t_ref)
 
     def update(self, rec: CycleRecord, tau_last: np.ndarray) -> None:
         finite = self._prepare(rec.q_raw, rec.stamp, rec.fresh, self.last_stamp, rec.q, rec.qd, self.T, self.gap,

@@ -36,6 +36,7 @@ from .config import ControllerConfig, RunConfig
 from .controllers import REGISTRY, Controller, Measurement, make_controller
 from .controllers.lean import LeanController, lean
 from .estimate import EstimateStage
+from .estimators import compiled
 from .interfaces import Clock, Monitor, ReferenceSource, Session
 from .join import HoldMeasured, Joined
 from .pacing import OverrunMonitor, Pacer
@@ -151,9 +152,18 @@ class ControlLoop:
         self.rt_reports: list = []
         self.ratelog = RateLimitedLog(1.0)
         self.on_fault: list[Callable[[Fault], None]] = []
+        # the tracking metric: each fresh sample against the reference at the sample's own instant
+        # (_judge); per joint, as a joint's samples may be missing from a cycle
         self.err_sum2, self.err_sum2_after = np.zeros(self.n), np.zeros(self.n)
         self.err_max, self.err_max_after = np.zeros(self.n), np.zeros(self.n)
-        self.err_n = self.err_n_after = 0
+        self.err_n, self.err_n_after = np.zeros(self.n, dtype=np.int64), np.zeros(self.n, dtype=np.int64)
+        self._e = np.zeros(self.n)
+        self._prev_ref = np.zeros((3, self.n))   # the last cycle's reference (q, dq, ddq) and its time
+        self._prev_t = -math.inf
+        # frames carry stamps of a clock of their own (python-can's: the epoch) where the loop's clock
+        # is the monotonic one: stamp = loop clock + stamp_offset
+        self._stamp_offset_of: Callable[[], float] | None = getattr(clock, "stamp_offset", None)
+        self.stamp_offset = 0.0
         # (wake delay [s], max |e| over the next second [rad], t)
         self.longest_wake_error: tuple[float, float, float] | None = None
         self._after_stall: tuple[float, float, int] | None = None
@@ -175,6 +185,11 @@ class ControlLoop:
         # supervisors beyond the drivers' own: each has check(rec) -> [(cause, joint, detail, values)]
         # and status() -> dict (cdr_rt.supervision)
         self.monitors: list[Monitor] = []
+        self._judge = _judge
+        self._judge(self.rec.q, self.rec.stamp, 0.0, False, self.rec.ref.q, self.rec.ref.dq, self.rec.ref.ddq,
+                    self._prev_ref.copy(), math.inf, self.rec.fresh, False, False, self._e, self.err_sum2.copy(),
+                    self.err_max.copy(), self.err_n.copy(), self.err_sum2.copy(), self.err_max.copy(),
+                    self.err_n.copy())        # compile (or load) it now, not in the first cycle
 
     # ------------------------------------------------------------------ state
     @property
@@ -327,6 +342,9 @@ class ControlLoop:
         self.t_begin = rec.t
         self._start_reference(rec, q, v)
         rec.ref = self.safety.clamp_reference(self.traj.sample(rec.t - self.ref_t0))
+        self._prev_t = -math.inf                 # the metric's reference history restarts here
+        if self._stamp_offset_of is not None:
+            self.stamp_offset = self._stamp_offset_of()
         self.tau[:] = 0.0
         rec.tau[:] = 0.0
         self.ctrl.reset(Measurement(q, rec.qd, rec.qdd, self.tau.copy()), rec.ref, self.tau.copy())
@@ -489,7 +507,8 @@ class ControlLoop:
             if self.inbox.pending:
                 self._apply(rec, CONTROLLER_REQUESTS)
             ctrl = self.ctrl
-            q_law, ref_law = self.estimate.law_inputs(rec, self.clock.now())   # at the instant the torque acts
+            off = self.stamp_offset                                # at the instant the torque acts
+            q_law, ref_law = self.estimate.law_inputs(rec, self.clock.now() + off, self.t_clock(rec) + off)
             rec.tau_cmd[:] = ctrl.update(Measurement(q_law, rec.qd, rec.qdd, self.tau, rec.hold), ref_law)
             tau: np.ndarray | None = safety.torque_ok(ctrl, rec.tau_cmd) \
                 if fast and type(ctrl) is LeanController else None
@@ -628,6 +647,12 @@ class ControlLoop:
         return {"controller": cfg.type}
 
     # ------------------------------------------------------------------ record stage
+    def t_clock(self, rec: CycleRecord) -> float:
+        """The loop clock's instant of the cycle's time rec.t (at which the reference is sampled):
+        its deadline, or on a schedule anchored to a SYNC or a drive's timer, that SYNC (the
+        deadline is read_offset after it)."""
+        return rec.deadline - (self.pacer.read_offset if self.pacer.synced else 0.0)
+
     def _record(self, rec: CycleRecord) -> None:
         st = self.stats
         st.hist["read"].add(rec.read_s)
@@ -637,9 +662,7 @@ class ControlLoop:
         st.hist["sim"].add(rec.sim_s)
         st.hist["host_cycle"].add(rec.cycle_s - rec.sim_s)
         st.cycles += 1
-        e = rec.ref.q - rec.q
-        if self._state is LoopState.RUNNING:
-            self._metrics(rec, e)
+        e = self._error(rec)
         self._telemetry(rec, e)
         bb = self.blackbox
         for b, io in enumerate(self.ios):
@@ -655,22 +678,43 @@ class ControlLoop:
                 self.black_boxes = [*self.black_boxes[-9:], (f, self.blackbox.freeze())]
                 self._event("black_box", str(f), {"cause": f.cause})
 
-    def _metrics(self, rec: CycleRecord, e: np.ndarray) -> None:
-        ae = np.abs(e)
-        self.err_sum2 += e * e
-        self.err_n += 1
-        np.maximum(self.err_max, ae, out=self.err_max)
-        if rec.t - self.t_begin >= 1.0:
-            self.err_sum2_after += e * e
-            self.err_n_after += 1
-            np.maximum(self.err_max_after, ae, out=self.err_max_after)
+    def _error(self, rec: CycleRecord) -> np.ndarray:
+        """The tracking error of the cycle's samples, each against the reference at its own instant,
+        and (running) the metrics of the fresh ones.
+
+        A sample on a clock of its own (a periodic SYNC, a drive's timer) belongs to its cycle's
+        time. A sample the loop's own frame triggers (an MIT reply: the state when the previous
+        command arrived) is as old as its stamp says: about a period before the cycle's time, less
+        the previous cycle's wake delay and compute time. Judged at the cycle's time, the wall
+        clock's jitter in that instant would count as tracking error (0.3 ms at 31 deg/s is
+        0.009 deg). The reference at the sample's instant is carried from the nearer of this
+        cycle's and the last cycle's reference by its own derivatives (second order:
+        cdr_rt.estimators.predict.lead_reference's rule), so no reference source is asked for
+        another instant."""
+        running = self._state is LoopState.RUNNING
+        triggered = self.estimate.triggered
+        base = self.t_clock(rec) + self.stamp_offset if triggered else 0.0
+        ref = rec.ref
+        worst = self._judge(rec.q, self.estimate.last_stamp, base, triggered, ref.q, ref.dq, ref.ddq,
+                            self._prev_ref, rec.t - self._prev_t, rec.fresh, running,
+                            running and rec.t - self.t_begin >= 1.0, self._e,
+                            self.err_sum2, self.err_max, self.err_n,
+                            self.err_sum2_after, self.err_max_after, self.err_n_after)
+        self._prev_t = rec.t
+        if running:
+            self._stall_error(rec, worst)
+        if self._stamp_offset_of is not None and not rec.k & 1023:   # a stepped system time, once a second
+            self.stamp_offset = self._stamp_offset_of()
+        return self._e
+
+    def _stall_error(self, rec: CycleRecord, worst_now: float) -> None:
         # the error a long wake delay caused: the largest |e| in the second after it
         if rec.wake_delay > 2 * self.T and (self.longest_wake_error is None
                                              or rec.wake_delay > self.longest_wake_error[0]):
             self._after_stall = (rec.wake_delay, 0.0, rec.k)
         if self._after_stall is not None:
             late, worst, k0 = self._after_stall
-            worst = max(worst, float(ae.max()))
+            worst = max(worst, worst_now)
             self._after_stall = (late, worst, k0)
             if self.longest_wake_error is None or late >= self.longest_wake_error[0]:
                 self.longest_wake_error = (late, worst, k0 * self.T)
@@ -680,9 +724,9 @@ class ControlLoop:
     def tracking(self) -> dict[str, Any]:
         deg = 180.0 / math.pi
         out: dict[str, Any] = {
-            "rms_deg": (np.sqrt(self.err_sum2 / max(self.err_n, 1)) * deg).tolist(),
+            "rms_deg": (np.sqrt(self.err_sum2 / np.maximum(self.err_n, 1)) * deg).tolist(),
             "max_deg": (self.err_max * deg).tolist(),
-            "rms_deg_after_1s": (np.sqrt(self.err_sum2_after / max(self.err_n_after, 1)) * deg).tolist(),
+            "rms_deg_after_1s": (np.sqrt(self.err_sum2_after / np.maximum(self.err_n_after, 1)) * deg).tolist(),
             "max_deg_after_1s": (self.err_max_after * deg).tolist()}
         w = self.longest_wake_error
         out["longest_wake"] = None if w is None else {"delay_s": w[0], "max_error_deg_after": w[1] * deg,
@@ -775,6 +819,46 @@ class ControlLoop:
             s["tau"] = [latest[idx[f"tau{j}"]] for j in range(self.n)]
             s["gain"] = [latest[idx[f"gain{j}"]] for j in range(self.n)]
         return s
+
+
+@compiled
+def _judge(q, stamps, base, triggered, ref_q, ref_dq, ref_ddq, prev, back, fresh, count, after, e,
+           sum2, mx, cnt, sum2_after, mx_after, cnt_after):
+    """ControlLoop._error, per joint, in one call: e = reference at the sample's instant - sample,
+    the instant `stamps[j] - base` seconds from the cycle's time where `triggered` (else the cycle's
+    time); the reference from this cycle's (ref_*) or, nearer, the last cycle's (`prev`, `back`
+    seconds before). Accumulates the fresh samples' squares and maxima where `count` (and `after`);
+    returns the largest |e| among them. Then `prev` holds this cycle's reference."""
+    worst = 0.0
+    for j in range(q.shape[0]):
+        h = stamps[j] - base if triggered else 0.0
+        if h == 0.0:
+            r = ref_q[j]
+        elif h < -0.5 * back:
+            d = h + back
+            r = prev[0, j] + d * prev[1, j] + 0.5 * d * d * prev[2, j]
+        else:
+            r = ref_q[j] + h * ref_dq[j] + 0.5 * h * h * ref_ddq[j]
+        ej = r - q[j]
+        e[j] = ej
+        if count and fresh[j]:
+            a = abs(ej)
+            sum2[j] += ej * ej
+            cnt[j] += 1
+            if a > mx[j]:
+                mx[j] = a
+            if after:
+                sum2_after[j] += ej * ej
+                cnt_after[j] += 1
+                if a > mx_after[j]:
+                    mx_after[j] = a
+            if a > worst:
+                worst = a
+    for j in range(q.shape[0]):
+        prev[0, j] = ref_q[j]
+        prev[1, j] = ref_dq[j]
+        prev[2, j] = ref_ddq[j]
+    return worst
 
 
 def _deg(q: np.ndarray) -> str:

@@ -87,8 +87,10 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
     est_cfg = dataclasses.replace(r0.controller.estimation,
                                   torque_delay=r0.controller.estimation.torque_delay + plant.delay + command_delay)
     diff = make_estimator(est_cfg, T, mbar=mbar if "mbar" in ctrl.p else None)
-    # the law at the instant its torque acts (estimation.predict), as the loop feeds it
-    law = LawInputs((plant.delay + command_delay) * T if est_cfg.predict else 0.0)
+    # the law at the instant its torque acts (estimation.predict), as the loop feeds it: the sample
+    # led over the sensor and command delays, the reference (sampled now) over the command delay
+    law = LawInputs((plant.delay + command_delay) * T if est_cfg.predict else 0.0,
+                    ref_lead=command_delay * T if est_cfg.predict else 0.0)
     gain_name = REGISTRY[r0.controller.type].adaptive_gain
 
     t = np.arange(K) * T

@@ -55,13 +55,36 @@ def sleep_until_abs(deadline: float) -> None:
         time.sleep(remaining)
 
 
+def epoch_minus_monotonic(tries: int = 5) -> float:
+    """time.time() - time.monotonic(), read where the two reads were closest together (a read
+    interrupted between them would be off by the interruption)."""
+    best, offset = math.inf, 0.0
+    for _ in range(tries):
+        a = time.monotonic()
+        w = time.time()
+        b = time.monotonic()
+        if b - a < best:
+            best, offset = b - a, w - 0.5 * (a + b)
+    return offset
+
+
 class WallClock:
-    """The monotonic wall clock with a wake strategy: 'sleep', or 'spin' (sleep to deadline - margin, then spin)."""
+    """The monotonic wall clock with a wake strategy: 'sleep', or 'spin' (sleep to deadline - margin, then spin).
+
+    CAN frames carry python-can's stamps, seconds since the epoch (SocketCAN's kernel stamps,
+    socketcand's, cdr_sim's in real time), not this clock's: `stamp_offset` is what to add to an
+    instant of this clock to compare it with a frame's stamp. CLOCK_REALTIME and CLOCK_MONOTONIC
+    are slewed alike by NTP, so the offset moves only when the system time is stepped.
+    """
 
     def __init__(self, wake: str = "sleep", spin_margin: float = 0.0002):
         self.wake = wake
         self.margin = spin_margin
         self.now = time.monotonic
+
+    @staticmethod
+    def stamp_offset() -> float:
+        return epoch_minus_monotonic()
 
     def sleep_until(self, deadline: float) -> float:
         if self.wake == "spin":

@@ -11,9 +11,10 @@ from cdr_rt.estimate import EstimateStage
 from cdr_rt.estimation import EstimationConfig, make_estimator
 from cdr_rt.estimators import KalmanConfig
 from cdr_rt.estimators.predict import LawInputs, lead_reference, predict_position
+from cdr_rt.launch import launch
 from cdr_rt.record import CycleRecord
 
-from helpers import controller_cfg
+from helpers import controller_cfg, lockstep_run
 
 T = 0.001
 
@@ -74,10 +75,25 @@ def test_a_torque_driven_observer_carries_its_own_part_and_the_predictor_only_th
     np.testing.assert_allclose(q15, est.q + 0.5 * T * qd + 0.125 * T * T * qdd, rtol=0, atol=1e-15)
 
 
+def test_the_reference_is_led_from_its_own_instant_not_the_samples():
+    """A sample 0.6 T old (an MIT reply: the state when the previous command arrived) and a reference
+    sampled 0.1 T before the command (the cycle's time): the state is carried 0.6 T, the reference
+    0.1 T, to the same instant. A study's sensor delay: the reference (sampled now) is not led."""
+    law = LawInputs(0.0, on_arrival=True, max_lead=2 * T)
+    q, qd, qdd = np.zeros(2), np.ones(2), np.zeros(2)
+    ref = Reference(np.zeros(2), np.full(2, 2.0), np.zeros(2))
+    q_law, ref_law = law(None, q, qd, qdd, ref, None, np.full(2, 1.0 - 0.6 * T), 1.0, 1.0 - 0.1 * T)
+    np.testing.assert_allclose(q_law, 0.6 * T, rtol=1e-9)
+    np.testing.assert_allclose(ref_law.q, 2.0 * 0.1 * T, rtol=1e-9)
+    _, ref_study = LawInputs(T, ref_lead=0.0)(None, q, qd, qdd, ref)
+    np.testing.assert_array_equal(ref_study.q, ref.q)
+
+
 @pytest.mark.parametrize("at_sync", [True, False])
 def test_the_estimate_stage_leads_by_the_protocols_delay(at_sync):
     """CiA 402 on a periodic SYNC: a fixed lead of the feedback delay; a command that acts on
-    arrival: from the sample's stamp to now. `predict: false`: the sample and its reference."""
+    arrival: the state from the sample's stamp to now, the reference from the cycle's instant to
+    now. `predict: false`: the sample and its reference."""
     cfg = controller_cfg("pid_nftsm_robot").estimation
     assert cfg.predict
     stage = EstimateStage(cfg, T, 2, np.array([0.15, 0.09]), torque_lag=1, acts_at_sync=at_sync)
@@ -86,8 +102,8 @@ def test_the_estimate_stage_leads_by_the_protocols_delay(at_sync):
     rec.stamp[:] = 2.0 - 0.6 * T
     stage.est.reset(rec.q.copy(), rec.qd.copy())
     rec.ref = Reference(np.zeros(2), np.full(2, 1.0), np.zeros(2))
-    _, ref = stage.law_inputs(rec, 2.0)
-    np.testing.assert_allclose(ref.q, np.full(2, T if at_sync else 0.6 * T))
+    _, ref = stage.law_inputs(rec, 2.0, 2.0 - 0.2 * T)
+    np.testing.assert_allclose(ref.q, np.full(2, T if at_sync else 0.2 * T))
     off = EstimateStage(dataclasses.replace(cfg, predict=False), T, 2, np.array([0.15, 0.09]), torque_lag=1)
     q, ref = off.law_inputs(rec, 2.0)
     assert q is rec.q and ref is rec.ref
@@ -105,3 +121,36 @@ def test_samples_close_together_keep_their_spacing_only_where_the_loop_triggers_
     rec.q_raw[:], rec.stamp[:], rec.fresh[:] = 1e-4, 1.0 + 0.1 * T, True
     stage.update(rec, np.zeros(2))
     np.testing.assert_allclose(rec.dt, T if at_sync else 0.1 * T)
+
+
+def _odrive_torques(shift: float, offset_known: bool, cycles: int = 300) -> np.ndarray:
+    """Torques of a lockstep ODrive run (its sample a fraction of a period old when the torque acts)
+    whose frames carry stamps `shift` seconds off the loop's clock (python-can's epoch stamps against
+    the monotonic clock, on a real bus), the loop told the offset or not."""
+    L = launch(lockstep_run("odrive"))
+    try:
+        def restamp(channel, msg):
+            msg.timestamp += shift
+            return msg
+        L.sims[0].frame_hooks.append(restamp)
+        L.loop._stamp_offset_of = (lambda: shift) if offset_known else None
+        L.loop.start()
+        L.loop.begin()
+        out = []
+        for _ in range(cycles):
+            L.loop.cycle()
+            out.append(L.loop.rec.tau.copy())
+        assert L.loop.safety.fault is None
+        return np.array(out)
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+def test_the_horizon_is_measured_on_the_stamps_clock():
+    """A command's instant and a sample's stamp are compared on one clock: the same run with its
+    frames stamped on a clock 1000 s off gives the same torques when the loop knows the offset,
+    and others (no prediction: the horizon clipped to 0) when it does not."""
+    same = _odrive_torques(0.0, False)
+    np.testing.assert_allclose(_odrive_torques(1000.0, True), same, rtol=0, atol=1e-6)
+    assert np.abs(_odrive_torques(1000.0, False) - same).max() > 1e-3

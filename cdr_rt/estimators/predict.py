@@ -51,14 +51,24 @@ class LawInputs:
     command's instant `now`, capped at `max_lead` (a stale sample is the estimate's business, not
     the predictor's). lead = 0 and not on_arrival: the law sees the sample, unchanged.
 
+    The reference is led to the same instant from the instant it was sampled at: on a periodic SYNC
+    that is the sample's SYNC (the cycle's time, so `ref_lead` = `lead`); on arrival, from `t_ref`,
+    the clock instant of the cycle's time. A sample the loop's own command triggers (an MIT reply)
+    was taken when the previous command arrived, about a period before the cycle's time; a sample
+    that reaches the law late (a study's sensor delay) was taken before the reference's instant.
+    Led from the sample's instant instead, the reference would be ahead of the instant the torque
+    acts by that much, and the robot would track it that much early.
+
     An estimator that carries its estimate over its `torque_delay` intervals (a torque-driven
     observer: cdr_rt.estimators.base) has done that much of the prediction with the torques it
     knows; the rest, and all of it for one that does not, is carried at the estimated velocity and
     acceleration from its position estimate.
     """
 
-    def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0):
+    def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0,
+                 ref_lead: float | None = None):
         self.lead = float(lead)
+        self.ref_lead = self.lead if ref_lead is None else float(ref_lead)
         self.on_arrival = bool(on_arrival)
         self.max_lead = float(max_lead)
 
@@ -74,12 +84,16 @@ class LawInputs:
 
     def __call__(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, ref: Reference,
                  dt: np.ndarray | None = None, stamp: np.ndarray | None = None,
-                 now: float = 0.0) -> tuple[np.ndarray, Reference]:
+                 now: float = 0.0, t_ref: float | None = None) -> tuple[np.ndarray, Reference]:
         if not self.active:
             return q, ref
         h = self.lead if stamp is None else self.horizon(stamp, now)
+        if not self.on_arrival:
+            h_ref: float | np.ndarray = self.ref_lead
+        else:
+            h_ref = h if t_ref is None else min(max(now - t_ref, 0.0), self.max_lead)
         if getattr(est, "METHOD", "filters") == "filters":         # carries nothing: all of h from the sample
-            return predict_position(q, qd, qdd, h), lead_reference(ref, h)
+            return predict_position(q, qd, qdd, h), lead_reference(ref, h_ref)
         delay = est.torque_delay
         rest = np.maximum(h - delay * (est.period if dt is None else dt), 0.0) if delay else h
-        return predict_position(est.q, qd, qdd, rest), lead_reference(ref, h)
+        return predict_position(est.q, qd, qdd, rest), lead_reference(ref, h_ref)
