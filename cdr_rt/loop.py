@@ -682,20 +682,22 @@ class ControlLoop:
         """The tracking error of the cycle's samples, each against the reference at its own instant,
         and (running) the metrics of the fresh ones.
 
-        A sample on a clock of its own (a periodic SYNC, a drive's timer) belongs to its cycle's
-        time. A sample the loop's own frame triggers (an MIT reply: the state when the previous
-        command arrived) is as old as its stamp says: about a period before the cycle's time, less
-        the previous cycle's wake delay and compute time. Judged at the cycle's time, the wall
-        clock's jitter in that instant would count as tracking error (0.3 ms at 31 deg/s is
-        0.009 deg). The reference at the sample's instant is carried from the nearer of this
+        A sample of the periodic SYNC the schedule is anchored to (CiA 402) belongs to its SYNC's
+        cycle (Reader.sync_ahead relabels a read that ran past the next one), exactly; its frame's
+        receive stamp is later by the transit. Every other sample is as old as its stamp says: an
+        MIT reply holds the state when the previous command arrived, about a period before the
+        cycle's time less the previous cycle's wake delay and compute time; a drive's timer (ODrive)
+        drifts on its own crystal away from the phase the schedule was anchored to. Judged at the
+        cycle's time, the wall clock's jitter in that instant would count as tracking error (0.3 ms
+        at 31 deg/s is 0.009 deg). The reference at the sample's instant is carried from the nearer of this
         cycle's and the last cycle's reference by its own derivatives (second order:
         cdr_rt.estimators.predict.lead_reference's rule), so no reference source is asked for
         another instant."""
         running = self._state is LoopState.RUNNING
-        triggered = self.estimate.triggered
-        base = self.t_clock(rec) + self.stamp_offset if triggered else 0.0
+        stamped = not self.estimate.acts_at_sync
+        base = self.t_clock(rec) + self.stamp_offset if stamped else 0.0
         ref = rec.ref
-        worst = self._judge(rec.q, self.estimate.last_stamp, base, triggered, ref.q, ref.dq, ref.ddq,
+        worst = self._judge(rec.q, self.estimate.last_stamp, base, stamped, ref.q, ref.dq, ref.ddq,
                             self._prev_ref, rec.t - self._prev_t, rec.fresh, running,
                             running and rec.t - self.t_begin >= 1.0, self._e,
                             self.err_sum2, self.err_max, self.err_n,
@@ -822,16 +824,16 @@ class ControlLoop:
 
 
 @compiled
-def _judge(q, stamps, base, triggered, ref_q, ref_dq, ref_ddq, prev, back, fresh, count, after, e,
+def _judge(q, stamps, base, stamped, ref_q, ref_dq, ref_ddq, prev, back, fresh, count, after, e,
            sum2, mx, cnt, sum2_after, mx_after, cnt_after):
     """ControlLoop._error, per joint, in one call: e = reference at the sample's instant - sample,
-    the instant `stamps[j] - base` seconds from the cycle's time where `triggered` (else the cycle's
+    the instant `stamps[j] - base` seconds from the cycle's time where `stamped` (else the cycle's
     time); the reference from this cycle's (ref_*) or, nearer, the last cycle's (`prev`, `back`
     seconds before). Accumulates the fresh samples' squares and maxima where `count` (and `after`);
     returns the largest |e| among them. Then `prev` holds this cycle's reference."""
     worst = 0.0
     for j in range(q.shape[0]):
-        h = stamps[j] - base if triggered else 0.0
+        h = stamps[j] - base if stamped else 0.0
         if h == 0.0:
             r = ref_q[j]
         elif h < -0.5 * back:

@@ -86,12 +86,35 @@ def test_the_defaults_hold_on_an_emulated_wall_clock(launched, clean_rms):
     assert loop.estimate.reseeded > 0 and loop.ctrl.tde.held > 0   # stalls were handled as gaps
 
 
-def test_a_sync_the_loop_sends_itself_pays_for_every_stall():
-    """The same timing with the SYNC sent by the loop after its commands: the first cycle after a
-    stall reads a sample taken before it, and the error grows an order of magnitude."""
-    drive_timed = _max_after_1s(6.0, **{"loop.timing": WALL})
-    loop_timed = _max_after_1s(6.0, **{"loop.timing": WALL, "loop.sync": "loop"})
-    assert loop_timed > 5 * drive_timed, (loop_timed, drive_timed)
+def test_after_a_stall_a_sample_is_judged_at_its_own_instant():
+    """The SYNC sent by the loop after its commands: the first cycle after a stall reads a sample
+    taken before it (no SYNC went out meanwhile). Judged at the cycle's time, that sample showed the
+    stall's length at the reference's speed as error (half a degree and more); judged at its own
+    instant, the loop's figures are the simulator's truth (the reference against the plant at each
+    cycle's instant)."""
+    L = launch(lockstep_run("cia402", **{"loop.timing": WALL, "loop.sync": "loop"}))
+    try:
+        loop, sim = L.loop, L.sims[0]
+        loop.start()
+        loop.begin()
+        s2, n, worst, nominal = np.zeros(2), 0, 0.0, 0.0
+        while loop.k < 6000:
+            loop.cycle()
+            rec = loop.rec
+            if rec.t >= 1.0:
+                t = rec.t + sim.t - loop.t_clock(rec)            # the world's instant in loop time
+                e = loop.motion.raw(t - loop.ref_t0)[0] - sim.q
+                s2, n, worst = s2 + e * e, n + 1, max(worst, float(np.abs(e).max()))
+                nominal = max(nominal, float(np.abs(rec.ref.q - rec.q).max()))
+        assert loop.safety.fault is None and loop.clock.timing.summary()["stalls"] >= 5
+        tr = loop.tracking()
+    finally:
+        L.loop.stop()
+        L.close()
+    true_rms, true_max = np.degrees(np.sqrt(s2 / n)), math.degrees(worst)
+    np.testing.assert_allclose(tr["rms_deg_after_1s"], true_rms, rtol=0.15)
+    assert 0.7 * true_max < max(tr["max_deg_after_1s"]) < 1.3 * true_max, (tr, true_max)
+    assert math.degrees(nominal) > 5 * true_max, (math.degrees(nominal), true_max)
 
 
 def test_a_single_stall_is_a_gap_not_a_spike(launched):
