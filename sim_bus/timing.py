@@ -158,6 +158,9 @@ def from_config(cfg: TimingConfig, base_dir: Path | None = None) -> TimingModel 
         return None
     if cfg.kind == "random":
         ms = 1e-3
+        cfg = cfg.resolved()
+        assert cfg.late_ms is not None and cfg.stall_ms is not None
+        assert cfg.late_fraction is not None and cfg.stall_fraction is not None
         return RandomTiming(cfg.seed, cfg.late_fraction, (cfg.late_ms[0] * ms, cfg.late_ms[1] * ms),
                             cfg.stall_fraction, (cfg.stall_ms[0] * ms, cfg.stall_ms[1] * ms),
                             (cfg.compute_ms[0] * ms, cfg.compute_ms[1] * ms), cfg.feedback_late_fraction,

@@ -14,7 +14,7 @@ from cdr_rt.config import load_run
 from cdr_rt.launch import launch
 from cdr_rt.recorder import Recorder, as_arrays, read_states
 from cdr_rt.schema import ConfigError
-from sim_bus.timing import RandomTiming, TraceTiming
+from sim_bus.timing import RandomTiming, TraceTiming, from_config
 
 from helpers import CONFIGS, lockstep_run
 
@@ -146,6 +146,35 @@ def test_timing_models_are_deterministic_and_replayable():
     assert any(late > 0.004 for late, _ in seq_a) and any(0.0009 < late < 0.0031 for late, _ in seq_a)
     tr = TraceTiming([0.0, 0.002, 0.0], [0.0003, 0.0004, 0.0002])
     assert [tr.next_cycle(k) for k in range(4)] == [(0.0, 0.0003), (0.002, 0.0004), (0.0, 0.0002), (0.0, 0.0003)]
+
+
+def _wakes(cfg: dict, cycles: int) -> np.ndarray:
+    model = from_config(load_run(CONFIGS / "runs" / "default.yaml", {"loop.clock": "lockstep",
+                                                                    "loop.timing": cfg}).loop.timing)
+    return np.array([model.next_cycle(k)[0] for k in range(cycles)])
+
+
+def test_the_default_draws_are_this_machines_measured_wakes():
+    """`kind: random` with nothing else is the real-time acceptance runs' wall clock (docs/realtime.md:
+    the idle VM's 30-minute CiA 402 run had a wake p99 of 0.35 ms, 0.4 % of wakes past 0.75 ms and a
+    longest wake of 10.4 ms; the 10-minute MIT and ODrive runs 0.03 % and 0.06 % past a period /
+    0.75 ms, longest 5.3 and 1.8 ms): over 30 emulated minutes, a p99 of 0.25-0.5 ms, 0.03-0.8 %
+    past 0.75 ms and a handful of stalls, none past 20 ms."""
+    late = _wakes({"kind": "random"}, 1_800_000)
+    assert 0.25e-3 < np.percentile(late, 99) < 0.5e-3
+    assert 0.0003 < np.mean(late > 0.75e-3) < 0.008
+    assert 1 <= np.sum(late > 5e-3) <= 15 and late.max() <= 20e-3
+
+
+def test_the_stress_profile_is_the_old_default_and_keys_override_a_profile():
+    """`profile: stress` draws what `kind: random` drew before the calibration (a stall every ~2 s);
+    a key given overrides the profile's value."""
+    old = RandomTiming(seed=0, late_fraction=0.02, late_s=(1e-3, 3e-3), stall_fraction=0.0005,
+                       stall_s=(5e-3, 50e-3))
+    stress = _wakes({"kind": "random", "profile": "stress"}, 20000)
+    np.testing.assert_allclose(stress, [old.next_cycle(k)[0] for k in range(20000)], rtol=1e-12, atol=0)
+    assert np.sum(stress > 5e-3) >= 5
+    assert not np.any(_wakes({"kind": "random", "profile": "stress", "stall_fraction": 0.0}, 20000) > 3.1e-3)
 
 
 def test_timing_config_errors_name_the_key():

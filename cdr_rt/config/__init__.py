@@ -14,7 +14,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from ..calibration import apply_calibration
 from ..controllers import REGISTRY
@@ -252,19 +252,29 @@ class CaseConfig:
 
 @dataclass(frozen=True)
 class TimingConfig:
-    """Lockstep timing emulation (sim_bus.timing): what the wall clock does to the loop, in simulated time."""
+    """Lockstep timing emulation (sim_bus.timing): what the wall clock does to the loop, in simulated time.
+
+    `kind: random` draws late wakes, stalls and compute times; the keys left out (null) take the
+    `profile`'s values: `measured` is this VM's real-time acceptance runs (docs/realtime.md: wake
+    p99 0.2-0.4 ms, 0.03-0.4 % of wakes past 0.75 ms, a stall past 5 ms every few minutes, the
+    longest 10 ms on an idle machine), `stress` the harder timing the emulation shipped with
+    (2 % of wakes 1-3 ms late, a 5-50 ms stall every 2 s), for stress tests.
+    """
 
     kind: Literal["none", "random", "trace", "histogram"] = spec(
         "none", doc="none; random draws; trace replays a recording's wakes; histogram samples a summary's")
     seed: int = spec(0, doc="seed of the random draws")
-    late_fraction: float = spec(0.02, in_range(0, 1, False, False), doc="fraction of wakes that come late")
-    late_ms: tuple[float, float] = spec((1.0, 3.0),
-                                      doc="a late wake is this late [ms]")
-    stall_fraction: float = spec(0.0005, in_range(0, 1, False, False), doc="fraction of wakes that are stalls")
-    stall_ms: tuple[float, float] = spec((5.0, 50.0),
-                                       doc="a stall is this long [ms]")
-    compute_ms: tuple[float, float] = spec((0.0, 0.0),
-                                         doc="time from the wake to the commands leaving [ms]")
+    profile: Literal["measured", "stress"] = spec(
+        "measured", doc="random: the values of the keys below left null (TimingConfig.PROFILES)")
+    late_fraction: float | None = spec(None, doc="fraction of wakes that come late (measured 0.0125, stress 0.02)")
+    late_ms: tuple[float, float] | None = spec(None, doc="a late wake is this late [ms] (measured [0.2, 1], "
+                                                         "stress [1, 3])")
+    stall_fraction: float | None = spec(None, doc="fraction of wakes that are stalls (measured 3e-6: one in "
+                                                  "5.5 min at 1 kHz; stress 5e-4: one in 2 s)")
+    stall_ms: tuple[float, float] | None = spec(None, doc="a stall is this long [ms] (measured [5, 20], "
+                                                          "stress [5, 50])")
+    compute_ms: tuple[float, float] = spec((0.0, 0.0), doc="time from the wake to the commands leaving [ms] "
+                                                           "(this VM's host cycle: [0.15, 0.4])")
     read_ms: tuple[float, float] = spec((0.0, 0.0),
                                       doc="how long the read stage takes after the wake [ms]; frames arriving "
                                           "meanwhile are read")
@@ -274,12 +284,29 @@ class TimingConfig:
                                                doc="how late such a frame is [ms]")
     file: str | None = spec(None, doc="trace: an MCAP recording; histogram: a run summary (--json)")
 
+    # the `random` draws a profile fills in
+    PROFILES: ClassVar[dict[str, dict[str, Any]]] = {
+        "measured": {"late_fraction": 0.0125, "late_ms": (0.2, 1.0), "stall_fraction": 3e-6,
+                     "stall_ms": (5.0, 20.0)},
+        "stress": {"late_fraction": 0.02, "late_ms": (1.0, 3.0), "stall_fraction": 5e-4,
+                   "stall_ms": (5.0, 50.0)},
+    }
+
+    def resolved(self) -> TimingConfig:
+        """The keys left null filled in from the profile."""
+        prof = self.PROFILES[self.profile]
+        return dataclasses.replace(self, **{k: v for k, v in prof.items() if getattr(self, k) is None})
+
     def check(self, err) -> None:
         if self.kind in ("trace", "histogram") and not self.file:
             err("file", f"timing kind {self.kind!r} needs a file")
+        for key in ("late_fraction", "stall_fraction"):
+            v = getattr(self, key)
+            if v is not None and not 0 <= v <= 1:
+                err(key, f"must be in [0, 1], got {v!r}")
         for key in ("late_ms", "stall_ms", "compute_ms", "read_ms", "feedback_late_ms"):
             v = getattr(self, key)
-            if len(v) != 2 or not 0 <= v[0] <= v[1]:
+            if v is not None and (len(v) != 2 or not 0 <= v[0] <= v[1]):
                 err(key, f"must be [lo, hi] with 0 <= lo <= hi, got {list(v)}")
 
 
