@@ -62,7 +62,10 @@ class LawInputs:
     An estimator that carries its estimate over its `torque_delay` intervals (a torque-driven
     observer: cdr_rt.estimators.base) has done that much of the prediction with the torques it
     knows; the rest, and all of it for one that does not, is carried at the estimated velocity and
-    acceleration from its position estimate.
+    acceleration from its position estimate. The observer's intervals are the samples' last
+    spacing; the instant the torque acts may come sooner (an MIT reply after a late command is
+    followed by a command on time): the rest is then negative, a step back from the carried
+    estimate.
     """
 
     def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0,
@@ -95,5 +98,5 @@ class LawInputs:
         if getattr(est, "METHOD", "filters") == "filters":         # carries nothing: all of h from the sample
             return predict_position(q, qd, qdd, h), lead_reference(ref, h_ref)
         delay = est.torque_delay
-        rest = np.maximum(h - delay * (est.period if dt is None else dt), 0.0) if delay else h
+        rest = h - delay * (est.period if dt is None else dt) if delay else h
         return predict_position(est.q, qd, qdd, rest), lead_reference(ref, h_ref)
