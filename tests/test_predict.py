@@ -73,9 +73,16 @@ def test_a_torque_driven_observer_carries_its_own_part_and_the_predictor_only_th
     assert np.all(np.abs(q1 - q_true_next) < 1e-7)      # the state where the next torque acts
     q15, _ = LawInputs(1.5 * T)(est, q, qd, qdd, ref)
     np.testing.assert_allclose(q15, est.q + 0.5 * T * qd + 0.125 * T * T * qdd, rtol=0, atol=1e-15)
-    # the torque acting sooner than the observer's interval: a step back from its carried estimate
-    q05, _ = LawInputs(0.5 * T)(est, q, qd, qdd, ref)
+    # on arrival, the torque acting sooner than the observer's interval: a step back from its
+    # carried estimate; on a periodic SYNC the carried estimate
+    on_arrival = LawInputs(0.0, on_arrival=True, max_lead=2 * T)
+    q05, _ = on_arrival(est, q, qd, qdd, ref, np.full(2, T), np.full(2, 1.0 - 0.5 * T), 1.0)
     np.testing.assert_allclose(q05, est.q - 0.5 * T * qd + 0.125 * T * T * qdd, rtol=0, atol=1e-15)
+    q05, _ = LawInputs(0.5 * T)(est, q, qd, qdd, ref)
+    np.testing.assert_array_equal(q05, est.q)
+    # across a gap the observer carried one period, not the gap
+    q_gap, _ = on_arrival(est, q, qd, qdd, ref, np.full(2, 50 * T), np.full(2, 1.0 - 1.5 * T), 1.0)
+    np.testing.assert_allclose(q_gap, est.q + 0.5 * T * qd + 0.125 * T * T * qdd, rtol=0, atol=1e-15)
 
 
 def test_the_reference_is_led_from_its_own_instant_not_the_samples():

@@ -63,9 +63,11 @@ class LawInputs:
     observer: cdr_rt.estimators.base) has done that much of the prediction with the torques it
     knows; the rest, and all of it for one that does not, is carried at the estimated velocity and
     acceleration from its position estimate. The observer's intervals are the samples' last
-    spacing; the instant the torque acts may come sooner (an MIT reply after a late command is
-    followed by a command on time): the rest is then negative, a step back from the carried
-    estimate.
+    spacing; on arrival, the instant the torque acts may come sooner (an MIT reply after a late
+    command is followed by a command on time): the rest is then negative, a step back from the
+    carried estimate (exact for a constant acceleration). On a periodic SYNC the spacing passes
+    the fixed lead only after skipped periods; there the carried estimate is kept (stepping back
+    measured 5-10 % worse under stalls: docs/accuracy.md).
     """
 
     def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0,
@@ -98,5 +100,11 @@ class LawInputs:
         if getattr(est, "METHOD", "filters") == "filters":         # carries nothing: all of h from the sample
             return predict_position(q, qd, qdd, h), lead_reference(ref, h_ref)
         delay = est.torque_delay
-        rest = h - delay * (est.period if dt is None else dt) if delay else h
+        if not delay:
+            return predict_position(est.q, qd, qdd, h), lead_reference(ref, h_ref)
+        # the observer's intervals: the samples' spacing, a period across a gap (carry_step)
+        carried = est.period if dt is None else np.where((dt > 0.0) & (dt <= est.max_gap), dt, est.period)
+        rest = h - delay * carried
+        if not self.on_arrival:
+            rest = np.maximum(rest, 0.0)
         return predict_position(est.q, qd, qdd, rest), lead_reference(ref, h_ref)
