@@ -29,6 +29,32 @@ def default_run(request):
         L.close()
 
 
+# the wall clock as measured on this VM (loop.timing's `measured` profile, the real-time acceptance
+# runs' wakes) with the host's compute time; the goal: within 1.5x of the clean lockstep figure
+WALL_CLOCK = {"kind": "random", "seed": 0, "compute_ms": [0.15, 0.4]}
+
+
+@pytest.fixture(scope="module")
+def wall_clock_run(default_run):
+    protocol = default_run[0]
+    L = launch(lockstep_run(protocol, **{"loop.timing": WALL_CLOCK}))
+    try:
+        L.loop.start()
+        L.loop.run(duration=SECONDS)
+        return protocol, L.loop.safety.fault, L.loop.tracking(), L.loop.clock.timing.summary()
+    finally:
+        L.loop.stop()
+        L.close()
+
+
+def test_every_protocol_holds_case_1_on_the_emulated_wall_clock_within_1_5x(default_run, wall_clock_run):
+    protocol, fault, tr, timing = wall_clock_run
+    assert fault is None, (protocol, fault)
+    assert timing["late_wakes"] > 50, timing                   # the emulation did its job
+    rms, clean = np.array(tr["rms_deg_after_1s"]), np.array(default_run[2]["rms_deg_after_1s"])
+    assert np.all(rms <= 1.5 * clean), (protocol, rms, clean)
+
+
 def test_the_shipped_robots_carry_a_17_bit_joint_encoder():
     for protocol in RUNS:
         sensor = lockstep_run(protocol).robot.plant.sensor
