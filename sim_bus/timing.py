@@ -5,10 +5,12 @@ its work takes before the commands leave, and tells the world how late each driv
 the host. The plant runs on under the held torque meanwhile, exactly as on a real robot whose
 PC stalled. Deterministic for a seed; a recorded run's wakes and compute times can be replayed.
 
-Sources of the numbers: `random` draws late wakes and stalls as this machine shows them (wake
-p99 0.4-1.5 ms, stalls of 5-70 ms every few minutes), `trace` replays the per-cycle `wake` and
-`compute` columns of an MCAP recording (`cdr-rt run --record`), `histogram` samples a run
-summary's wake histogram.
+Sources of the numbers: `random` draws late wakes and stalls, by default (`profile: measured`,
+cdr_rt.config.TimingConfig.PROFILES) as this VM's real-time acceptance runs showed them on an idle
+machine (wake p99 0.35 ms, 0.4 % of wakes past 0.75 ms, a 5-20 ms stall every few minutes), or
+the harder `stress` profile (2 % of wakes 1-3 ms late, a 5-50 ms stall every 2 s); `trace`
+replays the per-cycle `wake` and `compute` columns of an MCAP recording (`cdr-rt run --record`),
+`histogram` samples a run summary's wake histogram.
 """
 
 from __future__ import annotations
@@ -46,6 +48,9 @@ class TimingModel:
 
 @dataclass
 class RandomTiming(TimingModel):
+    """Seeded draws per cycle; its field defaults are the `stress` profile's (a config's `kind: random`
+    fills them from its profile: from_config)."""
+
     seed: int = 0
     late_fraction: float = 0.02
     late_s: tuple[float, float] = (1e-3, 3e-3)
