@@ -109,6 +109,8 @@ class EstimateStage:
         self.reseeded += int(gaps)
         # the samples' own spacing where it differs from the period; the estimator re-seeds a joint
         # whose sample follows a gap longer than max_gap_periods (cdr_rt.estimation)
+        if self.est.fuses_motor:      # the motor encoder beside the sample (cdr_rt.estimators.fused)
+            self.est.observe_motor(rec.q_motor, rec.fresh)
         qd, qdd = self.est.update(self._q, None if uniform else rec.dt, tau_last)
         rec.q[:] = self._q
         rec.qd[:] = qd

@@ -14,8 +14,8 @@ sensor delay. `tests/test_margin.py` shows the mapping matches the CAN loop in l
 an Mbar the tool calls stable runs there, and one it calls unstable faults there.
 
 Why 50 % is the warning threshold: under this machine's measured wall-clock timing, emulated in
-lockstep (sim_bus.timing: 2 % of wakes 1-3 ms late, 0.05 % stalls of 5-50 ms, 0.15-0.4 ms of
-compute), the shipped elbow at 86 % of its limit lost stability in 2 of 3 60-second runs, at 43 %
+lockstep (sim_bus.timing's `stress` profile: 2 % of wakes 1-3 ms late, 0.05 % stalls of 5-50 ms,
+0.15-0.4 ms of compute), the shipped elbow at 86 % of its limit lost stability in 2 of 3 60-second runs, at 43 %
 in none (docs/realtime.md).
 """
 
@@ -85,7 +85,10 @@ def study_equivalent(run: RunConfig, duration: float | None = None) -> Pipeline:
         "robot.plant.sensor.delay_periods": sensor.delay_periods + delay,
         "robot.plant.actuator.torque_limit": [j.limits.torque for j in run.robot.joints],
     }
-    if sensor.bits is None and sensor.resolution_rad is None and max(res) > 0:
+    # the coarser of the encoder's step and the wire's (MIT's 16-bit position is coarser than a 17-bit encoder)
+    encoder = (sensor.resolution_rad if sensor.resolution_rad is not None
+               else 0.0 if sensor.bits is None else 2 * math.pi / 2**sensor.bits)
+    if max(res) > encoder:
         over["robot.plant.sensor.resolution_rad"] = max(res)
     if max(tq) > 0:
         over["robot.plant.actuator.quantization"] = tq

@@ -40,8 +40,14 @@ def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
     return int((x - lo) * ((1 << bits) - 1) / (hi - lo))
 
 
-def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
+def uint_to_float(u: float, lo: float, hi: float, bits: int) -> float:
     return u * (hi - lo) / ((1 << bits) - 1) + lo
+
+
+def code_centre(u: int, lo: float, hi: float, bits: int) -> float:
+    """The middle of the interval a truncated code stands for (what the motor measured is anywhere
+    in [u, u + 1) steps): decoding at its bottom would leave the loop half a step off on average."""
+    return min(uint_to_float(u + 0.5, lo, hi, bits), hi)
 
 
 class Ranges:
@@ -85,7 +91,9 @@ def pack_reply(motor_id: int, p: float, v: float, t: float, r: Ranges, temperatu
 
 
 def unpack_reply(data: bytes, r: Ranges) -> tuple[int, float, float, float, int | None, int | None]:
-    """-> (motor id, position, velocity, torque, temperature byte or None, error code or None)."""
+    """-> (motor id, position, velocity, torque, temperature byte or None, error code or None).
+
+    The firmware truncates each value to its code; each is decoded at its code's centre."""
     if len(data) not in (6, 8):
         raise ProtocolError(f"MIT reply must be 6 or 8 bytes, got {len(data)}")
     d = data
@@ -94,8 +102,8 @@ def unpack_reply(data: bytes, r: Ranges) -> tuple[int, float, float, float, int 
     tu = ((d[4] & 0xF) << 8) | d[5]
     temp = d[6] if len(d) == 8 else None
     err = d[7] if len(d) == 8 else None
-    return (d[0], uint_to_float(pu, -r.p, r.p, 16), uint_to_float(vu, -r.v, r.v, 12),
-            uint_to_float(tu, -r.t, r.t, 12), temp, err)
+    return (d[0], code_centre(pu, -r.p, r.p, 16), code_centre(vu, -r.v, r.v, 12),
+            code_centre(tu, -r.t, r.t, 12), temp, err)
 
 
 class MitDriver(Driver):

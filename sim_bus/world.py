@@ -34,6 +34,7 @@ import can
 import numpy as np
 
 from cdr_rt.config import CaseConfig, RobotConfig
+from cdr_rt.timing import epoch_minus_monotonic
 
 from .firmware import TWINS
 from .plant import Plant
@@ -163,7 +164,7 @@ class SimRobot:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0 = time.monotonic()                   # monotonic time of world time 0 (real time)
-        self._epoch = time.time() - time.monotonic()  # frame stamps: seconds since the epoch, as python-can's
+        self._epoch = epoch_minus_monotonic()  # frame stamps: seconds since the epoch, as python-can's
         self.overruns = 0
         self.behind_max = 0.0
         # Real time: while the world's work is heavy and a reader pumps (SimBus.recv in this

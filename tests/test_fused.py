@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from cdr_rt import estimate
 from cdr_rt.config import ConfigError, load_run
 from cdr_rt.estimation import EstimationConfig, make_estimator
 from cdr_rt.estimators.fused import MotorEncoderConfig, MotorFusion
@@ -114,20 +113,7 @@ def _true_error(run, duration: float) -> np.ndarray:
     return np.degrees(np.array(out))
 
 
-@pytest.fixture
-def wired(monkeypatch):
-    """The estimate stage's side input for a fusing estimator (the call cdr_rt/estimate.py is to make;
-    idempotent, so harmless once it does)."""
-    update = estimate.EstimateStage.update
-
-    def with_motor(self, rec, tau_last):
-        if self.est.fuses_motor:
-            self.est.observe_motor(rec.q_motor, rec.fresh)
-        update(self, rec, tau_last)
-    monkeypatch.setattr(estimate.EstimateStage, "update", with_motor)
-
-
-def test_fused_beats_the_joint_encoder_alone_on_every_joint_against_the_true_angle(wired):
+def test_fused_beats_the_joint_encoder_alone_on_every_joint_against_the_true_angle():
     over = {"loop.clock": "lockstep"}
     default = load_run(CONFIGS / "runs" / "default.yaml", over)
     fused = load_run(CONFIGS / "runs" / "default.yaml", {

@@ -306,16 +306,7 @@ def _e2e_rms_after_1s(L, seconds):
     return np.degrees(np.sqrt(s2 / n))
 
 
-# MIT's wire carries the position in 16 bits (0.0055 deg at the joint here, coarser than the 17-bit
-# encoder) by the firmware's truncation, and drivers/mit.py decodes a code at the bottom of its
-# interval: the robot then stands half a wire step (0.0027 deg) off the reference on average, which
-# the study does not have. Decoded at the middle of the interval, the loop's true error is 0.0047 /
-# 0.0050 deg against the study's 0.0054 / 0.0048 with the wire's step (docs/accuracy.md).
-MIT_WIRE_BIAS = pytest.mark.xfail(strict=True, reason="drivers/mit.py decodes the reply position at the bottom "
-                                  "of the truncated code's interval (a half-step bias the study has not)")
-
-
-@pytest.mark.parametrize("protocol", [p if p != "mit" else pytest.param(p, marks=MIT_WIRE_BIAS) for p in PROTOCOLS])
+@pytest.mark.parametrize("protocol", PROTOCOLS)
 def test_end_to_end_case1_matches_the_study(launched, protocol):
     """Case 1 through the full CAN loop vs the study runner with the same pipeline.
 

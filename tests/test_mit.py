@@ -3,6 +3,7 @@
 import dataclasses
 
 import can
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -147,3 +148,15 @@ def test_drive_timeout_reasons():
 @given(st.one_of(st.just(0x000), st.integers(0, 0x7FF)), st.binary(min_size=0, max_size=8))
 def test_decoder_never_raises_foreign_errors_or_nonfinite(arb, data):
     decode_fuzzed(_mit_driver(), arb, data)
+
+
+def test_a_reply_is_decoded_at_its_codes_centre_so_the_mean_error_is_not_half_a_step():
+    """The firmware truncates: a value decoded at the bottom of its code reads low by half a step
+    on average, which the loop would track as a standing error."""
+    step = 2 * AK80_9.p / 65535
+    xs = np.linspace(-1.0, 1.0, 2001) + 0.3 * step
+    errs = np.array([M.unpack_reply(M.pack_reply(1, x, 0.0, 0.0, AK80_9), AK80_9)[1] - x for x in xs])
+    assert np.abs(errs).max() <= 0.5 * step + 1e-12
+    assert abs(errs.mean()) < 0.05 * step
+    top = M.unpack_reply(M.pack_reply(1, 1e9, 0.0, 0.0, AK80_9), AK80_9)[1]
+    assert top == AK80_9.p                      # the top code stays inside the range
