@@ -177,6 +177,10 @@ class Differentiator:
 
     fuses_motor = False
 
+    def observe_motor(self, q_motor, fresh=None) -> None:
+        """Only a fusing estimator (fuses_motor) takes the motor encoder."""
+        raise TypeError(f"{type(self).__name__} does not fuse a motor encoder")
+
     def __init__(self, cfg: EstimationConfig, period: float):
         self.period = period
         self.max_gap = cfg.max_gap_periods * period

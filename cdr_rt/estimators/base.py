@@ -93,6 +93,10 @@ class KernelEstimator:
     METHOD = ""
     ROWS = 4
     fuses_motor = False            # takes no motor encoder beside the sample (cdr_rt.estimators.fused does)
+
+    def observe_motor(self, q_motor, fresh=None) -> None:
+        """Only a fusing estimator (fuses_motor) takes the motor encoder."""
+        raise TypeError(f"{type(self).__name__} does not fuse a motor encoder")
     cfg: Any = None
     STEP: Callable = staticmethod(lambda *a: None)
     torque_input = False
