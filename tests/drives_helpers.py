@@ -3,6 +3,7 @@ python-can virtual channel (for third-party masters), waiting for a condition wi
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
 import math
@@ -13,10 +14,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import can
+import canopen
 
 from cdr_rt.config import load_section
 from drivers import ProtocolError, host_heartbeats
 from sim_bus.firmware import TWINS
+from sim_bus.firmware.cia402 import object_dictionary
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
@@ -183,3 +186,20 @@ def decode_fuzzed(d, arb: int, data: bytes, velocity_reported: bool = True) -> N
         assert math.isfinite(d.feedback.position)
         assert math.isfinite(d.feedback.velocity) or not velocity_reported
     assert not math.isinf(d.feedback.torque) and not math.isinf(d.feedback.velocity)
+
+
+@contextlib.contextmanager
+def cia402_master(q: float = 0.3):
+    """One simulated CiA 402 drive (node 1, the joint at q rad) and a canopen master on its virtual
+    channel: (host, the master's RemoteNode, the twin)."""
+    host = TwinHost([robot("cia402").joints[0]], q=q)
+    net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.02
+    net.connect(interface="virtual", channel=host.channel)
+    node = canopen.RemoteNode(1, object_dictionary(1, 10000))
+    net.add_node(node)
+    try:
+        yield host, node, host.twins[0]
+    finally:
+        net.disconnect()
+        host.close()

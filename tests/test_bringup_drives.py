@@ -8,7 +8,6 @@ import math
 from pathlib import Path
 
 import can
-import canopen
 import cantools
 import odrive_can
 import pytest
@@ -17,11 +16,10 @@ from canopen.sdo.exceptions import SdoAbortedError
 from drivers import cia402 as C
 from drivers import mit as M
 from drivers import odrive as O
-from sim_bus.firmware.cia402 import object_dictionary
 from sim_bus.firmware.mit import ZERO_STALL, MitTwin
 from sim_bus.firmware.odrive import OdriveTwin
 
-from drives_helpers import TwinHost, robot
+from drives_helpers import cia402_master, robot
 
 COUNTS_PER_RAD = 131072 / (2 * math.pi)
 
@@ -29,17 +27,8 @@ COUNTS_PER_RAD = 131072 / (2 * math.pi)
 @pytest.fixture
 def drive():
     """One simulated CiA 402 drive (node 1, joint at 0.3 rad) and a canopen master on a virtual channel."""
-    host = TwinHost([robot("cia402").joints[0]], q=0.3)
-    net = canopen.Network()
-    net.NOTIFIER_CYCLE = 0.02
-    net.connect(interface="virtual", channel=host.channel)
-    node = canopen.RemoteNode(1, object_dictionary(1, 10000))
-    net.add_node(node)
-    try:
-        yield host, node, host.twins[0]
-    finally:
-        net.disconnect()
-        host.close()
+    with cia402_master(0.3) as parts:
+        yield parts
 
 
 def _enable(node, tw):

@@ -9,7 +9,6 @@ import re
 import struct
 
 import can
-import canopen
 import numpy as np
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError
@@ -24,10 +23,9 @@ from cdr_rt.reading import Reader
 from cdr_rt.record import CycleRecord
 from drivers import cia402 as C
 from drivers.base import BringupError
-from sim_bus.firmware.cia402 import object_dictionary
 
 from bringup_helpers import robot_file, true_robot
-from drives_helpers import TwinHost, robot
+from drives_helpers import cia402_master, robot
 from helpers import lockstep_run
 
 CPR = 131072
@@ -38,19 +36,9 @@ JOINT_STEP = 2 * math.pi / 2**17            # the shipped 17-bit joint encoder [
 @pytest.fixture
 def drive():
     """One bare simulated drive (node 1) and a canopen master; its motor ahead of the joint by 1 mrad."""
-    host = TwinHost([robot("cia402").joints[0]], q=0.3)
-    tw = host.twins[0]
-    tw.sample(0.3, 0.0, 0.301, 0.5)
-    net = canopen.Network()
-    net.NOTIFIER_CYCLE = 0.02
-    net.connect(interface="virtual", channel=host.channel)
-    node = canopen.RemoteNode(1, object_dictionary(1, 10000))
-    net.add_node(node)
-    try:
+    with cia402_master(0.3) as (host, node, tw):
+        tw.sample(0.3, 0.0, 0.301, 0.5)
         yield host, node, tw
-    finally:
-        net.disconnect()
-        host.close()
 
 
 def test_0x6064_is_the_motor_behind_the_cable_and_0x60E4_the_joint_in_the_same_increments(drive):
