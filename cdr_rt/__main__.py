@@ -2,6 +2,6 @@
 
 import sys
 
-from .cli import main
+from cdr_rt.cli import main
 
 sys.exit(main())

@@ -216,6 +216,12 @@ class Driver(ABC):
     def torque_resolution(self) -> float:
         """Torque step at the joint [N m] that the protocol can carry (0: float)."""
 
+    def commanded_torque(self, msg: can.Message) -> float | None:
+        """The joint torque [N m] a torque command frame of this driver carries (`msg` as `command`
+        sends it), or None where `msg` is not one; inf where the frame commands more than a torque
+        (position gains on). For an observer of the bus that checks what reaches the drives."""
+        return None
+
     def encoder_note(self, link: Link, zeroed: bool) -> str:
         """Bring-up tools: what a zero at the present pose (`zeroed`: the drive's own, else an offset)
         means for an encoder the drive reports besides the joint's position; "" where it has one."""

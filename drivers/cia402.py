@@ -326,6 +326,12 @@ class Cia402Driver(Driver):
     def torque_resolution(self) -> float:
         return self.rated / 1000.0 * self.cfg.gear_ratio
 
+    def commanded_torque(self, msg: can.Message) -> float | None:
+        if msg.arbitration_id != RPDO1 + self.node_id or len(msg.data) != 4:
+            return None
+        _, permille = decode_rpdo1(bytes(msg.data))
+        return self.units.joint_torque(permille / 1000.0 * self.rated)
+
     def frames_per_cycle(self) -> list[int]:
         out = [4, 8]  # RPDO1 out, TPDO1 in (the bus adds one SYNC per cycle: needs_sync)
         if self.vel_mapped:

@@ -18,6 +18,8 @@ is the exit-motor-mode frame (leaving motor mode clears a fault whose condition 
 
 from __future__ import annotations
 
+import math
+
 import can
 
 from cdr_rt.config import DriverConfig
@@ -175,6 +177,14 @@ class MitDriver(Driver):
 
     def torque_resolution(self) -> float:
         return 2 * self.r.t / 4095 * self.cfg.gear_ratio
+
+    def commanded_torque(self, msg: can.Message) -> float | None:
+        if msg.arbitration_id != self.node_id or len(msg.data) != 8 or bytes(msg.data) in MAGIC:
+            return None
+        _, _, kp, kd, t = unpack_command(bytes(msg.data), self.r)
+        if kp or kd:            # position gains on: the torque is not the command alone
+            return math.inf
+        return self.units.joint_torque(t)
 
     def frames_per_cycle(self) -> list[int]:
         return [8, 8]  # command out, reply in (8 covers the newer firmware)

@@ -264,6 +264,11 @@ class OdriveDriver(Driver):
     def torque_resolution(self) -> float:
         return 0.0  # float32 N m
 
+    def commanded_torque(self, msg: can.Message) -> float | None:
+        if msg.arbitration_id != arb_id(self.node_id, SET_INPUT_TORQUE) or len(msg.data) < 4:
+            return None
+        return self.units.joint_torque(decode_input_torque(bytes(msg.data)))
+
     def frames_per_cycle(self) -> list[int]:
         # torque command out; encoder estimates in at >= 1 kHz; heartbeat amortised (not per cycle)
         return [DBC_LENGTH[SET_INPUT_TORQUE], 8]

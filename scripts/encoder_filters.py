@@ -11,7 +11,7 @@ encoders, sensor delay and the TDE margin is `cdr-rt estimators` (docs/estimator
 import dataclasses
 
 from cdr_rt.config import load_run, load_section
-from cdr_rt.study import simulate, with_overrides
+from cdr_rt.study.runner import simulate, with_overrides
 
 base = load_run("configs/runs/default.yaml")
 base = dataclasses.replace(base, controller=load_section("controller", "configs/controllers/pid_nftsm.yaml", 2))

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-import cdr_rt.study as study
+import cdr_rt.study.runner as study
 import sim_bus.plant as plant_mod
-from cdr_rt.estimator_study import CANDIDATES, _row_run, base_run
-from cdr_rt.study import simulate, with_overrides
+from cdr_rt.study.estimator_compare import CANDIDATES, _row_run, base_run
+from cdr_rt.study.runner import simulate, with_overrides
 
 BY = {c.name: c for c in CANDIDATES}
 _plant: dict = {}

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import sys
 
-import cdr_rt.study as study
+import cdr_rt.study.runner as study
 from cdr_rt.controllers import Measurement
 from cdr_rt.controllers.base import Controller
-from cdr_rt.estimator_study import main
+from cdr_rt.study.estimator_compare import main
 
 _made = {}
 _make = study.make_estimator

@@ -16,8 +16,7 @@ import time
 
 import numpy as np
 
-from cdr_rt.estimation import EstimationConfig, FilterConfig, make_estimator
-from cdr_rt.estimators import ESOConfig, KalmanConfig, LevantConfig
+from cdr_rt.estimation import ESOConfig, EstimationConfig, FilterConfig, KalmanConfig, LevantConfig, make_estimator
 
 T = 0.001
 CONFIGS = {

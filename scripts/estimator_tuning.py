@@ -17,8 +17,8 @@ import itertools
 
 import numpy as np
 
-from cdr_rt.estimator_study import Candidate, _row_run, base_run
-from cdr_rt.study import simulate
+from cdr_rt.study.estimator_compare import Candidate, _row_run, base_run
+from cdr_rt.study.runner import simulate
 
 
 def main() -> None:

@@ -40,7 +40,7 @@ class SimBus(can.BusABC):
                  config: str | None = None, realtime: bool = False, **kwargs):
         if channel is None:
             raise can.CanInitializationError("cdr_sim needs a channel (the simulated robot's bus channel)")
-        kwargs.pop("process", None)          # chosen by whoever starts the robot (cdr_rt.launch)
+        kwargs.pop("process", None)          # chosen by whoever starts the robot (cdr_rt.service.launch)
         self.channel = str(channel)
         self.channel_info = f"cdr_sim channel {self.channel}"
         self.receive_own_messages = receive_own_messages
@@ -168,7 +168,7 @@ class SimBus(can.BusABC):
 
     @property
     def simulator(self) -> Any:
-        """The simulated robot behind the channel (cdr_rt.loop keeps its work in this process,
+        """The simulated robot behind the channel (cdr_rt.rt.loop keeps its work in this process,
         `pumped_s`, apart from the host's)."""
         return self.robot
 

@@ -32,7 +32,7 @@ import can
 import numpy as np
 
 from cdr_rt.config import FAULT_KINDS, FaultConfig
-from cdr_rt.supervision import (
+from cdr_rt.rt.supervision import (
     CAN_ERR_BUSERROR,
     CAN_ERR_BUSOFF,
     CAN_ERR_CNT,

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cdr_rt.config import TimingConfig
-from cdr_rt.recorder import as_arrays, read_states
+from cdr_rt.service.recording import as_arrays, read_states
 
 
 class TimingModel:

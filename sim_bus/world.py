@@ -34,7 +34,7 @@ import can
 import numpy as np
 
 from cdr_rt.config import CaseConfig, RobotConfig
-from cdr_rt.timing import epoch_minus_monotonic
+from cdr_rt.rt.timing import epoch_minus_monotonic
 
 from .firmware import TWINS
 from .plant import Plant

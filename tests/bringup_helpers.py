@@ -1,6 +1,6 @@
 """Helpers for the bring-up tests: robot files of one's own (own channel, edits), and a simulated
 robot built from the *true* robot, registered first so the bring-up tools (built from a robot
-file that may be wrong) talk to it (cdr_rt.launch.open_buses reuses a registered SimRobot)."""
+file that may be wrong) talk to it (cdr_rt.service.launch.open_buses reuses a registered SimRobot)."""
 
 from __future__ import annotations
 

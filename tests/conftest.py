@@ -4,7 +4,7 @@ import pytest
 from hypothesis import settings
 
 from cdr_rt.config import load_run
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 from helpers import CONFIGS, lockstep_run
 

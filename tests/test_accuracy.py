@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 from helpers import RUNS, lockstep_run
 

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cdr_rt.cli import main
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 from helpers import CONFIGS, ROOT, examples, lockstep_run
 

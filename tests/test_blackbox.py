@@ -10,10 +10,10 @@ import sys
 import numpy as np
 import pytest
 
-from cdr_rt.blackbox import deadline_fault
 from cdr_rt.cli.status import format_status
-from cdr_rt.daemon import EXIT_FAULTED, Daemon
-from cdr_rt.launch import launch
+from cdr_rt.rt.blackbox import deadline_fault
+from cdr_rt.service.daemon import EXIT_FAULTED, Daemon
+from cdr_rt.service.launch import launch
 from sim_bus.faults import from_config
 
 from helpers import CONFIGS, ROOT, lockstep_run, started

@@ -19,12 +19,12 @@ from cdr_rt.bringup.probe import clear_errors, inspect
 from cdr_rt.bringup.rig import BringupRefused, PoseReference, Rig, hold_estimation
 from cdr_rt.bringup.sdo import transfer
 from cdr_rt.bringup.zero import zero
-from cdr_rt.calibration import calibration_path, load_calibration
 from cdr_rt.cli import main
 from cdr_rt.config import load_run, load_section, to_plain
-from cdr_rt.launch import launch
-from cdr_rt.margin import margin, study_equivalent
-from cdr_rt.study import with_overrides
+from cdr_rt.service.calibration import calibration_path, load_calibration
+from cdr_rt.service.launch import launch
+from cdr_rt.study.margin import margin, study_equivalent
+from cdr_rt.study.runner import with_overrides
 from drivers.base import Units
 
 from bringup_helpers import degrees, robot_file, run_file, true_robot, variant

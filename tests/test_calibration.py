@@ -8,7 +8,10 @@ import math
 import pytest
 import yaml
 
-from cdr_rt.calibration import (
+from cdr_rt.cli import main
+from cdr_rt.config import load_run
+from cdr_rt.schema import ConfigError
+from cdr_rt.service.calibration import (
     Calibration,
     JointCalibration,
     apply_calibration,
@@ -17,9 +20,6 @@ from cdr_rt.calibration import (
     load_calibration,
     write_calibration,
 )
-from cdr_rt.cli import main
-from cdr_rt.config import load_run
-from cdr_rt.schema import ConfigError
 
 from bringup_helpers import robot_file, run_file
 

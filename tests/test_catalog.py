@@ -10,10 +10,10 @@ import threading
 import numpy as np
 import pytest
 
-from cdr_rt import catalog
 from cdr_rt.config import load_run, load_section
-from cdr_rt.daemon import Daemon
 from cdr_rt.estimation import FilterConfig
+from cdr_rt.service import catalog
+from cdr_rt.service.daemon import Daemon
 
 from helpers import CONFIGS, started
 

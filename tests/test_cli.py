@@ -19,11 +19,11 @@ from hypothesis import strategies as st
 import cdr_rt.cli.configs as C
 from cdr_rt.cli import build_parser, main
 from cdr_rt.cli.status import FOREIGN, format_status, identity
-from cdr_rt.daemon import ControlServer
-from cdr_rt.progress import progress
-from cdr_rt.recorder import Recorder
-from cdr_rt.sweep import config_keys, key_hint
-from cdr_rt.telemetry import Ring
+from cdr_rt.rt.telemetry import Ring
+from cdr_rt.service.daemon import ControlServer
+from cdr_rt.service.recording import Recorder
+from cdr_rt.study.progress import progress
+from cdr_rt.study.sweep import config_keys, key_hint
 
 from helpers import CONFIGS, examples
 
@@ -373,7 +373,7 @@ def test_progress_shows_on_a_terminal_only():
 
 def test_progress_honours_tqdm_disable():
     """tqdm reads its TQDM_* settings when it is imported: a fresh process."""
-    code = ("import io, sys; from cdr_rt.progress import progress\n"
+    code = ("import io, sys; from cdr_rt.study.progress import progress\n"
             "class T(io.StringIO):\n    def isatty(self): return True\n"
             "f = T(); list(progress(range(3), desc='work', file=f)); sys.stdout.write(repr(f.getvalue()))")
     out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,

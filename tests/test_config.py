@@ -8,9 +8,9 @@ import pytest
 
 from cdr_rt.cli import main
 from cdr_rt.config import load_run, load_section
-from cdr_rt.launch import StartupError, launch
 from cdr_rt.schema import ConfigError
-from cdr_rt.study import simulate
+from cdr_rt.service.launch import StartupError, launch
+from cdr_rt.study.runner import simulate
 
 from helpers import CONFIGS
 

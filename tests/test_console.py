@@ -15,8 +15,8 @@ import pytest
 from cdr_rt.cli import main
 from cdr_rt.cli.service import format_controllers
 from cdr_rt.cli.status import format_status
-from cdr_rt.daemon import ControlServer, Daemon
-from cdr_rt.recorder import LOG_TOPIC, STATE_TOPIC
+from cdr_rt.service.daemon import ControlServer, Daemon
+from cdr_rt.service.recording import LOG_TOPIC, STATE_TOPIC
 
 from helpers import lockstep_run
 

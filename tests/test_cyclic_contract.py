@@ -23,7 +23,7 @@ import pytest
 from can.broadcastmanager import ModifiableCyclicTaskABC, RestartableCyclicTaskABC
 
 from cdr_rt.config import load_run
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 from drivers.cyclic import SocketcandCyclicTask
 from sim_bus.socketcand import SocketcandServer
 from sim_bus.world import SimRobot

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdr_rt.daemon import EXIT_FAULTED, SOCKETCAND_LOGGER, Daemon, quiet_routine_reads, request, request_raw
-from cdr_rt.recorder import as_arrays, read_states
+from cdr_rt.service.daemon import EXIT_FAULTED, SOCKETCAND_LOGGER, Daemon, quiet_routine_reads, request, request_raw
+from cdr_rt.service.recording import as_arrays, read_states
 
 from helpers import CONFIGS, ROOT
 

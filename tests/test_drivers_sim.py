@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cdr_rt.config import BusConfig, load_run, load_section
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 from drivers import cia402 as C
 from drivers.probe import probe
 from drivers.session import BringupError

@@ -18,9 +18,9 @@ from cdr_rt.bringup.probe import inspect
 from cdr_rt.bringup.rig import Rig
 from cdr_rt.bringup.zero import zero
 from cdr_rt.config import ConfigError
-from cdr_rt.launch import launch
-from cdr_rt.reading import Reader
-from cdr_rt.record import CycleRecord
+from cdr_rt.rt.read import Reader
+from cdr_rt.rt.record import CycleRecord
+from cdr_rt.service.launch import launch
 from drivers import cia402 as C
 from drivers.base import BringupError
 

@@ -22,24 +22,22 @@ import pytest
 from cdr_rt.config import load_run, load_section
 from cdr_rt.estimation import (
     Differentiator,
-    EstimationConfig,
-    FilterConfig,
-    LowPass,
-    make_estimator,
-)
-from cdr_rt.estimators import (
     ESOConfig,
+    EstimationConfig,
     ExtendedStateObserver,
+    FilterConfig,
     FilterKernel,
     KalmanConfig,
     KalmanFilter,
     LevantConfig,
     LevantDifferentiator,
+    LowPass,
     compiled,
+    make_estimator,
 )
-from cdr_rt.estimators.eso import eso_gains, eso_step
-from cdr_rt.estimators.kalman import kalman_step
-from cdr_rt.estimators.levant import levant_step
+from cdr_rt.estimation.eso import eso_gains, eso_step
+from cdr_rt.estimation.kalman import kalman_step
+from cdr_rt.estimation.levant import levant_step
 from cdr_rt.schema import ConfigError
 
 from estimation_signals import (

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from cdr_rt.estimator_study import CANDIDATES, SENSORS, _row_run, base_run, largest_stable, main
+from cdr_rt.study.estimator_compare import CANDIDATES, SENSORS, _row_run, base_run, largest_stable, main
 
 
 def test_largest_stable_is_the_top_of_the_stable_run_from_below():

@@ -9,8 +9,8 @@ import pytest
 
 from cdr_rt import faults as F
 from cdr_rt.config import load_run
-from cdr_rt.recorder import read_states
 from cdr_rt.schema import ConfigError
+from cdr_rt.service.recording import read_states
 
 from helpers import CONFIGS, ROOT
 

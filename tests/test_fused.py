@@ -1,4 +1,4 @@
-"""The joint and motor encoders fused into one position (cdr_rt.estimators.fused): the math on
+"""The joint and motor encoders fused into one position (cdr_rt.estimation.fused): the math on
 synthetic encoders, and the CAN loop on the paper's robot in lockstep against its true joint angle."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 
 from cdr_rt.config import ConfigError, load_run
 from cdr_rt.estimation import EstimationConfig, make_estimator
-from cdr_rt.estimators.fused import MotorEncoderConfig, MotorFusion
-from cdr_rt.launch import launch
+from cdr_rt.estimation.fused import MotorEncoderConfig, MotorFusion
+from cdr_rt.service.launch import launch
 
 from helpers import CONFIGS
 
@@ -59,7 +59,7 @@ def test_without_a_motor_reading_a_joint_runs_on_its_joint_encoder_and_a_stale_o
     est.reset(np.zeros(2))
     qm = np.array([0.0105, math.nan])                    # joint 1's drive reports no motor encoder
     est.observe_motor(qm, np.ones(2, dtype=bool))
-    with caplog.at_level(logging.WARNING, logger="cdr_rt.estimators.fused"):
+    with caplog.at_level(logging.WARNING, logger="cdr_rt.estimation.fused"):
         for _ in range(MotorFusion.CHECK_UPDATES):
             est.update(np.array([0.01, 0.02]))
     assert "joint(s) [1] report no motor encoder" in caplog.text

@@ -7,8 +7,8 @@ from cdr_rt.config import load_run
 from cdr_rt.controllers import Measurement, Reference, make_controller
 from cdr_rt.controllers.lean import HAVE_NUMBA, LeanController, lean
 from cdr_rt.estimation import make_estimator
-from cdr_rt.safety import GAIN_BOUNDS, Safety
-from cdr_rt.trajectory import Trajectory
+from cdr_rt.reference.trajectory import Trajectory
+from cdr_rt.rt.safety import GAIN_BOUNDS, Safety
 from sim_bus.plant import Plant
 
 from helpers import CONFIGS, lockstep_run

@@ -7,7 +7,7 @@ import pytest
 
 from cdr_rt.cli import main
 from cdr_rt.config import load_section
-from cdr_rt.safety import Safety
+from cdr_rt.rt.safety import Safety
 from cdr_rt.schema import ConfigError
 
 from helpers import CONFIGS

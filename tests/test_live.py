@@ -1,5 +1,5 @@
 """The live view: a Foxglove WebSocket client connects to a running daemon and gets schema-valid
-messages; the shipped layout is the one cdr_rt.live builds."""
+messages; the shipped layout is the one cdr_rt.service.live builds."""
 
 import json
 import logging
@@ -12,12 +12,12 @@ import time
 
 import pytest
 
-from cdr_rt import paths
 from cdr_rt.cli import main
-from cdr_rt.daemon import Daemon
-from cdr_rt.live import SDK_LOGGER, SUBPROTOCOL, LiveView, layout_json
-from cdr_rt.setpoints import SetpointCommands
-from cdr_rt.telemetry import Ring
+from cdr_rt.reference.setpoints import SetpointCommands
+from cdr_rt.rt.telemetry import Ring
+from cdr_rt.service import paths
+from cdr_rt.service.daemon import Daemon
+from cdr_rt.service.live import SDK_LOGGER, SUBPROTOCOL, LiveView, layout_json
 from test_daemon import wait_for, write_run
 
 from helpers import ROOT, started
@@ -28,8 +28,8 @@ foxglove = pytest.importorskip("foxglove", reason="the live view needs the `live
 
 def test_the_shipped_layout_is_the_generated_one():
     shipped = paths.config("foxglove", "cdr-rt.json")
-    assert shipped.read_text() == layout_json(), "regenerate: python -c 'from cdr_rt.live import write_layout; " \
-                                                 "write_layout(\"configs/foxglove/cdr-rt.json\")'"
+    assert shipped.read_text() == layout_json(), "regenerate: python -c 'from cdr_rt.service.live import " \
+                                                 "write_layout; write_layout(\"configs/foxglove/cdr-rt.json\")'"
     topics = set(re.findall(r'"(/cdr_rt/[a-z]+)', shipped.read_text()))
     assert topics == {"/cdr_rt/state", "/cdr_rt/log", "/cdr_rt/fault"}
 

@@ -8,7 +8,7 @@ fault-table RMS compared against a clean run) changed from one run to the next.
 import numpy as np
 import pytest
 
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 from helpers import lockstep_run
 

@@ -12,13 +12,13 @@ import can
 import numpy as np
 import pytest
 
-from cdr_rt import safety as S
 from cdr_rt.config import LoopConfig
-from cdr_rt.launch import launch
-from cdr_rt.loop import RateLimitedLog
-from cdr_rt.margin import study_equivalent
-from cdr_rt.reactions import Hold
-from cdr_rt.timing import Histogram, apply_rt_settings, restore_rt_settings
+from cdr_rt.rt import safety as S
+from cdr_rt.rt.loop import RateLimitedLog
+from cdr_rt.rt.reactions import Hold
+from cdr_rt.rt.timing import Histogram, apply_rt_settings, restore_rt_settings
+from cdr_rt.service.launch import launch
+from cdr_rt.study.margin import study_equivalent
 from drivers import cia402 as C
 from drivers import mit as M
 from drivers import odrive as O
@@ -311,7 +311,7 @@ def test_end_to_end_case1_matches_the_study(launched, protocol):
     """Case 1 through the full CAN loop vs the study runner with the same pipeline.
 
     The run files use pid_nftsm_robot (paper gains + velocity and Nhat filters). The study
-    runner gets what the wire adds (cdr_rt.margin.study_equivalent, the mapping the margin tool
+    runner gets what the wire adds (cdr_rt.study.margin.study_equivalent, the mapping the margin tool
     relies on): the drive's sample one period old when read (CiA 402 after its SYNC, MIT
     replying to the command) as a sensor delay the TDE pairs across, and the protocol's position
     and torque steps and the torque clamp.
@@ -345,7 +345,7 @@ def test_torque_rate_limit_is_applied_and_counted(launched):
 
 def test_overrun_log_is_rate_limited(caplog):
     rl = RateLimitedLog(1.0)
-    with caplog.at_level(logging.WARNING, logger="cdr_rt.loop"):
+    with caplog.at_level(logging.WARNING, logger="cdr_rt.rt.loop"):
         for i in range(1000):
             rl("overrun", i * 0.001, logging.WARNING, "overrun at %d", i)   # 1000 in one second
         rl("overrun", 1.5, logging.WARNING, "overrun at %d", 1500)

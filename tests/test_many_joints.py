@@ -14,9 +14,9 @@ import pytest
 
 from cdr_rt.cli import main
 from cdr_rt.config import load_run, load_section
-from cdr_rt.launch import launch
 from cdr_rt.schema import ConfigError, load_yaml
-from cdr_rt.study import simulate, with_overrides
+from cdr_rt.service.launch import launch
+from cdr_rt.study.runner import simulate, with_overrides
 from drivers.busload import BusLoadError, check_bus_load
 
 from helpers import CONFIGS

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cdr_rt.cli import main
-from cdr_rt.margin import WARN_FRACTION, margin, study_equivalent
+from cdr_rt.study.margin import WARN_FRACTION, margin, study_equivalent
 
 from helpers import CONFIGS, lockstep_run
 

@@ -1,5 +1,5 @@
 """The loop's tracking metric judges each sample against the reference at the sample's own instant
-(cdr_rt.loop.ControlLoop._error): an MIT reply carries the state of the previous command's arrival,
+(cdr_rt.rt.loop.ControlLoop._error): an MIT reply carries the state of the previous command's arrival,
 a CiA 402 TPDO the state at its SYNC."""
 
 import math
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from cdr_rt.launch import launch
-from cdr_rt.loop import _judge
+from cdr_rt.rt.loop import _judge
+from cdr_rt.service.launch import launch
 
 from helpers import lockstep_run
 

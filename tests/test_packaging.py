@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from cdr_rt import paths
+from cdr_rt.service import paths
 
 from helpers import CONFIGS, ROOT
 
@@ -125,7 +125,7 @@ def test_a_wheel_runs_from_an_empty_folder(installed, tmp_path):
     assert run(bin_ / "python", "-m", "cdr_rt", "--version").stdout.strip() == want
     assert run(bin_ / "python", "-m", "sim_bus", "--version").stdout.strip() == want.replace("cdr-rt", "cdr-sim")
 
-    where = run(bin_ / "python", "-c", "import cdr_rt, cdr_rt.paths as p; print(cdr_rt.__file__); "
+    where = run(bin_ / "python", "-c", "import cdr_rt, cdr_rt.service.paths as p; print(cdr_rt.__file__); "
                                        "print(p.config('runs', 'default.yaml')); "
                                        "print(len(list(p.config('cases').glob('case*.yaml'))))")
     module, default_run, cases = where.stdout.split()

@@ -16,7 +16,7 @@ from cdr_rt.config import (
     PlantConfig,
     load_run,
 )
-from cdr_rt.study import simulate, with_overrides
+from cdr_rt.study.runner import simulate, with_overrides
 from sim_bus import kernels
 from sim_bus.plant import Plant
 

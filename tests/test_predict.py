@@ -1,5 +1,5 @@
 """The predictor that feeds the law the state and reference at the instant its torque acts
-(cdr_rt.estimators.predict, estimation.predict)."""
+(cdr_rt.estimation.predict, estimation.predict)."""
 
 import dataclasses
 
@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 
 from cdr_rt.controllers.base import Reference
-from cdr_rt.estimate import EstimateStage
-from cdr_rt.estimation import EstimationConfig, make_estimator
-from cdr_rt.estimators import KalmanConfig
-from cdr_rt.estimators.predict import LawInputs, lead_reference, predict_position
-from cdr_rt.launch import launch
-from cdr_rt.record import CycleRecord
+from cdr_rt.estimation import EstimationConfig, KalmanConfig, make_estimator
+from cdr_rt.estimation.predict import LawInputs, lead_reference, predict_position
+from cdr_rt.rt.estimate import EstimateStage
+from cdr_rt.rt.record import CycleRecord
+from cdr_rt.service.launch import launch
 
 from helpers import controller_cfg, lockstep_run
 

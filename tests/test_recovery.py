@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from cdr_rt.config import load_section
-from cdr_rt.daemon import Daemon
-from cdr_rt.join import Joined, plan_duration
-from cdr_rt.requests import Inbox, Request, State
-from cdr_rt.setpoints import Limits, SetpointCommands, SetpointSource
-from cdr_rt.trajectory import ReferenceConfig, Trajectory
+from cdr_rt.reference.join import Joined, plan_duration
+from cdr_rt.reference.setpoints import Limits, SetpointCommands, SetpointSource
+from cdr_rt.reference.trajectory import ReferenceConfig, Trajectory
+from cdr_rt.rt.requests import Inbox, Request, State
+from cdr_rt.service.daemon import Daemon
 
 from helpers import CONFIGS, started
 

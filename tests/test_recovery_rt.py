@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cdr_rt.daemon import request
+from cdr_rt.service.daemon import request
 
 from helpers import CONFIGS, ROOT
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cdr_rt.config import load_section
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 from helpers import CONFIGS, lockstep_run
 

@@ -1,14 +1,14 @@
-"""The safety stage on its own: pure logic, no simulator, no CAN (cdr_rt.safety)."""
+"""The safety stage on its own: pure logic, no simulator, no CAN (cdr_rt.rt.safety)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from cdr_rt import safety as S
 from cdr_rt.controllers import Measurement, Reference, make_controller
-from cdr_rt.reactions import Disable, Hold, reaction_for
-from cdr_rt.record import CycleRecord
+from cdr_rt.rt import safety as S
+from cdr_rt.rt.reactions import Disable, Hold, reaction_for
+from cdr_rt.rt.record import CycleRecord
 
 from helpers import lockstep_run
 

@@ -10,9 +10,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cdr_rt.cli import main
-from cdr_rt.daemon import request
+from cdr_rt.reference.setpoints import (
+    Limits,
+    SetpointSource,
+    Shaper,
+    TrajectorySource,
+    Waypoints,
+    load_trajectory,
+    quintic,
+)
 from cdr_rt.schema import ConfigError
-from cdr_rt.setpoints import Limits, SetpointSource, Shaper, TrajectorySource, Waypoints, load_trajectory, quintic
+from cdr_rt.service.daemon import request
 from test_daemon import start, status, wait_for, write_run
 
 from helpers import CONFIGS, examples

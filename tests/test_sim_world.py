@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cdr_rt.config import load_run
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 from drivers import cia402_states as S
 from sim_bus import world
 from sim_bus.firmware.cia402 import Cia402Twin

@@ -14,7 +14,7 @@ import can
 import pytest
 
 from cdr_rt.config import BusConfig, load_run
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 from drivers.bus_io import BusIO
 from drivers.cia402 import SYNC_ID, sync_message
 from drivers.cyclic import SocketcandCyclicTask, socketcand_cyclic

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-import cdr_rt.figures as F
+import cdr_rt.study.figures as F
 from cdr_rt.cli import main
-from cdr_rt.compare import PAPER_CONTROLLERS, plan_case
 from cdr_rt.config import load_run, to_plain
-from cdr_rt.study import simulate, with_overrides
+from cdr_rt.study.compare import PAPER_CONTROLLERS, plan_case
+from cdr_rt.study.runner import simulate, with_overrides
 
 from helpers import CONFIGS, with_controller
 

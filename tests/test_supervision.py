@@ -1,4 +1,4 @@
-"""cdr_rt.supervision's monitors on frames and records made here (no simulator), its configuration,
+"""cdr_rt.rt.supervision's monitors on frames and records made here (no simulator), its configuration,
 the bus spy, the simulated faults' building blocks (sim_bus.faults), and the socketcand server's
 never-blocking push."""
 
@@ -13,14 +13,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cdr_rt import supervision as S
 from cdr_rt.config import load_run
 from cdr_rt.config.supervision import SupervisionConfig
 from cdr_rt.faults import TorqueSpy
-from cdr_rt.launch import launch
-from cdr_rt.reactions import reaction_for
-from cdr_rt.record import CycleRecord
+from cdr_rt.rt import supervision as S
+from cdr_rt.rt.reactions import reaction_for
+from cdr_rt.rt.record import CycleRecord
 from cdr_rt.schema import ConfigError, Ctx, build
+from cdr_rt.service.launch import launch
 from drivers import cia402, make_driver, mit, odrive
 from drivers.bus_io import BusIO
 from drivers.busload import frame_bits

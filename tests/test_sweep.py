@@ -4,10 +4,10 @@ import concurrent.futures as cf
 
 import pytest
 
-from cdr_rt import sweep as S
 from cdr_rt.cli import main
 from cdr_rt.config import load_run, load_section
-from cdr_rt.study import simulate, with_overrides
+from cdr_rt.study import sweep as S
+from cdr_rt.study.runner import simulate, with_overrides
 
 from helpers import CONFIGS
 

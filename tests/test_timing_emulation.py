@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from cdr_rt.config import load_run
-from cdr_rt.launch import launch
-from cdr_rt.recorder import Recorder, as_arrays, read_states
 from cdr_rt.schema import ConfigError
+from cdr_rt.service.launch import launch
+from cdr_rt.service.recording import Recorder, as_arrays, read_states
 from sim_bus.timing import RandomTiming, TraceTiming, from_config
 
 from helpers import CONFIGS, lockstep_run

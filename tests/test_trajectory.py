@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cdr_rt.trajectory import PrefilterConfig, ReferenceConfig, Trajectory
+from cdr_rt.reference.trajectory import PrefilterConfig, ReferenceConfig, Trajectory
 
 T = 0.001
 

@@ -18,7 +18,7 @@ import gc, json, sys
 from numba.core.dispatcher import Dispatcher
 sys.path.insert(0, "tests")
 from helpers import lockstep_run
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 def overloads():
     return {f"{d.py_func.__module__}.{d.py_func.__qualname__}": len(d.overloads)

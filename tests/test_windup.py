@@ -10,7 +10,7 @@ import pytest
 from cdr_rt.controllers import REGISTRY, Measurement, Reference
 from cdr_rt.controllers.base import params_as_arrays
 from cdr_rt.controllers.lean import HAVE_NUMBA, lean
-from cdr_rt.launch import launch
+from cdr_rt.service.launch import launch
 
 from helpers import controller_cfg, lockstep_run
 

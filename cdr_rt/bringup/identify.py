@@ -16,7 +16,7 @@ top is therefore `model.BAND_FRACTION` (1/5) of the robot file's cable resonance
 and at most 10 Hz; its bottom, 2 Hz, keeps the inertial torque a good part of the total against
 the hold's stiffness and friction.
 
-From the fit to an Mbar. The TDE stability limit depends on the whole pipeline (cdr_rt.margin):
+From the fit to an Mbar. The TDE stability limit depends on the whole pipeline (cdr_rt.study.margin):
 the robot file's plant is corrected to the identified values (the motor-side inertia I_i takes
 the difference J - M_ii of the link model, the motor damping takes B - Fv: the reflected rotor
 and gearbox inertia is the part of a new robot's model least known, the links' masses and
@@ -24,7 +24,7 @@ lengths come from its drawings), `margin()` bisects the largest stable Mbar per 
 model in batched lockstep runs of case 1 through the loop's own delays and filters, and the
 recommended Mbar is `RECOMMEND` = 0.9 x `WARN_FRACTION` = 45 % of it: more than a factor 2
 below the limit, the margin under which the wall-clock timing of a shared machine did not lose
-the robot (cdr_rt.margin), and 10 % clear of the margin tool's own warning, so that re-measuring
+the robot (cdr_rt.study.margin), and 10 % clear of the margin tool's own warning, so that re-measuring
 the margin of the written file (the bisection resolves the limit to about 2 %) does not warn. The
 controller file written is the run's controller with that Mbar.
 """
@@ -41,12 +41,12 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .. import paths
-from ..config import ControllerConfig, RunConfig, load_run, load_section, run_to_plain, to_plain
-from ..margin import WARN_FRACTION, MarginReport, margin
-from . import model
-from .fit import JointFit, fit_joint
-from .rig import HOLD_CASE, BringupRefused, PoseReference, Rig, model_plant
+from cdr_rt.bringup import model
+from cdr_rt.bringup.fit import JointFit, fit_joint
+from cdr_rt.bringup.rig import HOLD_CASE, BringupRefused, PoseReference, Rig, model_plant
+from cdr_rt.config import ControllerConfig, RunConfig, load_run, load_section, run_to_plain, to_plain
+from cdr_rt.service import paths
+from cdr_rt.study.margin import WARN_FRACTION, MarginReport, margin
 
 SETTLE = 0.5                 # [s] held before the excitation
 TAIL = 0.2                   # [s] held after it

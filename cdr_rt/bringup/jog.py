@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from ..controllers import Reference
-from . import model
-from .fit import JointFit, fit_joint, window_samples
-from .rig import BringupRefused, MotionLog, Rig, model_plant
+from cdr_rt.bringup import model
+from cdr_rt.bringup.fit import JointFit, fit_joint, window_samples
+from cdr_rt.bringup.rig import BringupRefused, MotionLog, Rig, model_plant
+from cdr_rt.controllers import Reference
 
 SETTLE = 0.5                 # [s] held before and after the moves
 GRAVITY_SNR = 3.0            # model gravity this many standard errors of the fitted offset: a usable test

@@ -25,9 +25,8 @@ import math
 
 import numpy as np
 
+from cdr_rt.config import PlantConfig
 from sim_bus.plant import Plant
-
-from ..config import PlantConfig
 
 BAND_FRACTION = 0.2          # the excitation stays below this fraction of the cable resonance
 

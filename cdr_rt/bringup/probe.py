@@ -14,10 +14,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from cdr_rt.bringup.rig import BringupRefused, Rig
 from drivers.base import BringupError
 from drivers.probe import Found, JointReport, probe
-
-from .rig import BringupRefused, Rig
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """The robot as the bring-up tools see it: buses and drives open, nothing enabled, probe first.
 
-`Rig` opens a run the way `cdr-rt run` does (`cdr_rt.launch.launch`: the buses, the simulated
+`Rig` opens a run the way `cdr-rt run` does (`cdr_rt.service.launch.launch`: the buses, the simulated
 robot behind `cdr_sim` buses, one driver per joint, the session, the clock) but starts no
 control loop. Tools ask it to `require()` the probe (every drive answers, reports no error, and
 what it reads back agrees with the robot file) before anything moves, and to `move(...)` joints:
@@ -24,12 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver
-from drivers.probe import JointReport, probe_joint
-from drivers.session import Session
-
-from .. import paths
-from ..config import (
+from cdr_rt.config import (
     ControllerConfig,
     PlantConfig,
     RunConfig,
@@ -39,12 +34,16 @@ from ..config import (
     load_run_data,
     to_plain,
 )
-from ..controllers import Reference
-from ..launch import Launched, StartupError, launch
-from ..loop import ControlLoop, LoopState
-from ..safety import Fault
-from ..schema import ConfigError, Ctx, Issue, load_yaml
-from ..timing import apply_rt_settings, restore_rt_settings
+from cdr_rt.controllers import Reference
+from cdr_rt.rt.loop import ControlLoop, LoopState
+from cdr_rt.rt.safety import Fault
+from cdr_rt.rt.timing import apply_rt_settings, restore_rt_settings
+from cdr_rt.schema import ConfigError, Ctx, Issue, load_yaml
+from cdr_rt.service import paths
+from cdr_rt.service.launch import Launched, StartupError, launch
+from drivers.base import Driver
+from drivers.probe import JointReport, probe_joint
+from drivers.session import Session
 
 # The case a robot file is opened with: the robot holds still where it is (on the simulator: at
 # rest at 0, no disturbance). Identification takes case 1 for its stability margin.

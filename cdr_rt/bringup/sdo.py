@@ -16,14 +16,13 @@ from typing import Any
 
 import can
 
+from cdr_rt.bringup.rig import BringupRefused
+from cdr_rt.config import DriverConfig
+from cdr_rt.rt.timing import WallClock
 from drivers import cia402
 from drivers.base import BringupError
 from drivers.bus_io import BusIO
 from drivers.session import Session
-
-from ..config import DriverConfig
-from ..timing import WallClock
-from .rig import BringupRefused
 
 CLIENTS = ("auto", "canopen", "cdr-rt")
 NOTIFIER_CYCLE = 0.05          # [s]: canopen's notifier thread polls the bus this often

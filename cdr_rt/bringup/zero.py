@@ -2,7 +2,7 @@
 
 The user puts the robot in a known pose (the pose that defines the joint angles, or any pose
 whose angles are known: a jig, a mechanical stop) and tells the tool its angles (default 0).
-Two ways to get from there to the calibration (cdr_rt.calibration):
+Two ways to get from there to the calibration (cdr_rt.service.calibration):
 
 - `drive`: the drive's own position is set to 0 at the pose (MIT set-zero frame, CiA 402 homing
   mode 6 with method 37/35 "current position", ODrive Set_Absolute_Position 0); the joint's
@@ -30,10 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from cdr_rt.bringup.rig import BringupRefused, Rig
+from cdr_rt.service.calibration import (
+    Calibration,
+    JointCalibration,
+    calibration_path,
+    load_calibration,
+    write_calibration,
+)
 from drivers.base import BringupError, Units
-
-from ..calibration import Calibration, JointCalibration, calibration_path, load_calibration, write_calibration
-from .rig import BringupRefused, Rig
 
 METHODS = ("drive", "offset")
 

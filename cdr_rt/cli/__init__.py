@@ -6,7 +6,7 @@ the exit code. To add a subcommand (e.g. `cdr-rt jog`):
 
 1. write `cdr_rt/cli/jog.py`:
 
-       from .common import CliError, add_command
+       from cdr_rt.cli.common import CliError, add_command
 
        def jog(args) -> int:
            if args.deg == 0:
@@ -26,7 +26,7 @@ User errors raise `CliError` (or a `ConfigError`, `RecordingError`, `SweepError`
 library); `main` turns them into one `error: ...` line (a ConfigError: one per issue) and a
 non-zero exit, never a traceback. Anything else is a bug: it is reported in one line too
 ("error: unexpected ..."), with exit 1 as Python's own; CDR_RT_TRACEBACK=1 shows the traceback.
-Work longer than a few seconds shows `cdr_rt.progress.progress(...)`.
+Work longer than a few seconds shows `cdr_rt.study.progress.progress(...)`.
 """
 
 from __future__ import annotations
@@ -35,12 +35,12 @@ import argparse
 import os
 import sys
 
-from .. import __version__
-from ..recorder import RecordingError
-from ..schema import ConfigError
-from ..sweep import SweepError
-from . import bringup, configs, margin, motion, recordings, service, study, tools
-from .common import CliError, HelpFormatter
+from cdr_rt import __version__
+from cdr_rt.cli import bringup, configs, margin, motion, recordings, service, study, tools
+from cdr_rt.cli.common import CliError, HelpFormatter
+from cdr_rt.schema import ConfigError
+from cdr_rt.service.recording import RecordingError
+from cdr_rt.study.sweep import SweepError
 
 GROUPS = (configs, service, motion, study, margin, tools, recordings, bringup)
 EXIT_BUG = 1           # what an uncaught exception gives; the message says it is a bug

@@ -2,6 +2,6 @@
 
 import sys
 
-from . import main
+from cdr_rt.cli import main
 
 sys.exit(main())

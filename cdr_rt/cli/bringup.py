@@ -15,17 +15,16 @@ from typing import Any
 
 import can
 
+from cdr_rt.bringup import identify as I
+from cdr_rt.bringup import jog as J
+from cdr_rt.bringup import probe as P
+from cdr_rt.bringup import sdo as S
+from cdr_rt.bringup import zero as Z
+from cdr_rt.bringup.rig import HOLD_TYPES, BringupRefused, Rig
+from cdr_rt.cli.common import CliError, add_command, input_file, names_in, output_file, positive
+from cdr_rt.config import detect_kind
+from cdr_rt.schema import load_yaml
 from drivers.base import BringupError
-
-from ..bringup import identify as I
-from ..bringup import jog as J
-from ..bringup import probe as P
-from ..bringup import sdo as S
-from ..bringup import zero as Z
-from ..bringup.rig import HOLD_TYPES, BringupRefused, Rig
-from ..config import detect_kind
-from ..schema import load_yaml
-from .common import CliError, add_command, input_file, names_in, output_file, positive
 
 
 def _config(path: str) -> Path:

@@ -8,9 +8,9 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .. import paths
-from ..config import RunConfig, detect_kind, load_run
-from ..schema import load_yaml
+from cdr_rt.config import RunConfig, detect_kind, load_run
+from cdr_rt.schema import load_yaml
+from cdr_rt.service import paths
 
 
 class CliError(Exception):

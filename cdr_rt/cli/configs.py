@@ -8,12 +8,11 @@ from pathlib import Path
 
 import yaml
 
+from cdr_rt.cli.common import add_command
+from cdr_rt.config import detect_kind, load_run, load_section, run_to_plain, to_plain
+from cdr_rt.schema import ConfigError, Issue, load_yaml
+from cdr_rt.service.calibration import apply_calibration, describe
 from drivers import drive_timeouts
-
-from ..calibration import apply_calibration, describe
-from ..config import detect_kind, load_run, load_section, run_to_plain, to_plain
-from ..schema import ConfigError, Issue, load_yaml
-from .common import add_command
 
 PROTOCOL_BLOCKS = ("cia402", "mit", "odrive")
 

@@ -1,12 +1,12 @@
-"""`cdr-rt margin`: the TDE stability margin of a run's pipeline, per joint (cdr_rt.margin)."""
+"""`cdr-rt margin`: the TDE stability margin of a run's pipeline, per joint (cdr_rt.study.margin)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 
-from ..margin import WARN_FRACTION, margin
-from .common import CliError, add_command, load_run_file, output_file, positive
+from cdr_rt.cli.common import CliError, add_command, load_run_file, output_file, positive
+from cdr_rt.study.margin import WARN_FRACTION, margin
 
 
 def margin_cmd(args: argparse.Namespace) -> int:

@@ -7,10 +7,10 @@ import json
 import math
 import time
 
-from ..setpoints import load_trajectory
-from .common import CliError, add_command, input_file, positive
-from .service import _ask
-from .status import identity
+from cdr_rt.cli.common import CliError, add_command, input_file, positive
+from cdr_rt.cli.service import _ask
+from cdr_rt.cli.status import identity
+from cdr_rt.reference.setpoints import load_trajectory
 
 
 def parse_targets(items: list[str], option: str = "JOINT=DEG") -> dict[str, float]:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..recorder import export_csv
-from ..recorder import plot as plot_recording
-from .common import FIGURE_FORMATS, CliError, add_command, output_file
+from cdr_rt.cli.common import FIGURE_FORMATS, CliError, add_command, output_file
+from cdr_rt.service.recording import export_csv
+from cdr_rt.service.recording import plot as plot_recording
 
 
 def plot(args: argparse.Namespace) -> int:

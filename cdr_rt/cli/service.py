@@ -1,8 +1,8 @@
 """`cdr-rt run` (the daemon) and its clients: `status`, `swap`, `reset-fault`, `stop`.
 
 `run` registers the daemon's extensions: the `setpoint` and `trajectory` commands
-(cdr_rt.setpoints), the live view (cdr_rt.live, `--live` or the run file's `live:`), the CAN
-traffic log (cdr_rt.canlog, `--can-log`)."""
+(cdr_rt.reference.setpoints), the live view (cdr_rt.service.live, `--live` or the run file's `live:`), the CAN
+traffic log (cdr_rt.service.canlog, `--can-log`)."""
 
 from __future__ import annotations
 
@@ -13,12 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from .. import catalog, paths
-from ..canlog import CanLog, check_path
-from ..daemon import Daemon, default_socket_path, queue_logging, request
-from ..live import LiveUnavailable, LiveView
-from ..setpoints import SetpointCommands
-from .common import (
+from cdr_rt.cli.common import (
     CliError,
     add_command,
     expect_kind,
@@ -26,7 +21,12 @@ from .common import (
     output_file,
     positive,
 )
-from .status import format_status, identity
+from cdr_rt.cli.status import format_status, identity
+from cdr_rt.reference.setpoints import SetpointCommands
+from cdr_rt.service import catalog, paths
+from cdr_rt.service.canlog import CanLog, check_path
+from cdr_rt.service.daemon import Daemon, default_socket_path, queue_logging, request
+from cdr_rt.service.live import LiveUnavailable, LiveView
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 

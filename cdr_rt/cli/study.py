@@ -11,13 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import estimator_study, paths
-from .. import sweep as S
-from ..compare import PAPER_CONTROLLERS, compare_main, controllers_in
-from ..figures import robustness_figure
-from ..progress import write
-from ..study import with_overrides
-from .common import (
+from cdr_rt.cli.common import (
     FIGURE_FORMATS,
     CliError,
     add_command,
@@ -29,6 +23,13 @@ from .common import (
     output_file,
     positive,
 )
+from cdr_rt.service import paths
+from cdr_rt.study import estimator_compare as estimator_study
+from cdr_rt.study import sweep as S
+from cdr_rt.study.compare import PAPER_CONTROLLERS, compare_main, controllers_in
+from cdr_rt.study.figures import robustness_figure
+from cdr_rt.study.progress import write
+from cdr_rt.study.runner import with_overrides
 
 
 def compare(args: argparse.Namespace) -> int:

@@ -6,11 +6,10 @@ import argparse
 
 import can
 
+from cdr_rt import faults as F
+from cdr_rt.cli.common import CliError, add_command, choose, names_in, output_file, positive
+from cdr_rt.study import bench as B
 from drivers.probe import probe as probe_bus
-
-from .. import bench as B
-from .. import faults as F
-from .common import CliError, add_command, choose, names_in, output_file, positive
 
 BUS_VANISH = "bus_vanish"       # the real-time scenarios faults.main runs beside its SCENARIOS table
 HOST_DEATH = "host_death"

@@ -16,10 +16,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from ..calibration import apply_calibration
-from ..controllers import REGISTRY
-from ..estimation import EstimationConfig
-from ..schema import (
+from cdr_rt.config.drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions, protocol_range_issues
+from cdr_rt.config.plant import (
+    ActuatorConfig,
+    CableConfig,
+    FrictionConfig,
+    LinksConfig,
+    MotorConfig,
+    PlantConfig,
+    SensorConfig,
+    check_plant_for,
+)
+from cdr_rt.config.setpoints import LiveConfig, SetpointConfig
+from cdr_rt.config.supervision import SupervisionConfig
+from cdr_rt.controllers import REGISTRY
+from cdr_rt.estimation import EstimationConfig
+from cdr_rt.reference.trajectory import ReferenceConfig
+from cdr_rt.schema import (
     _FAIL,
     REQUIRED,
     ConfigError,
@@ -36,20 +49,7 @@ from ..schema import (
     positive,
     spec,
 )
-from ..trajectory import ReferenceConfig
-from .drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions, protocol_range_issues
-from .plant import (
-    ActuatorConfig,
-    CableConfig,
-    FrictionConfig,
-    LinksConfig,
-    MotorConfig,
-    PlantConfig,
-    SensorConfig,
-    check_plant_for,
-)
-from .setpoints import LiveConfig, SetpointConfig
-from .supervision import SupervisionConfig
+from cdr_rt.service.calibration import apply_calibration
 
 __all__ = [
     "ActuatorConfig", "BusConfig", "CONTROLLER_PURPOSES",

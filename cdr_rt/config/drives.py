@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from ..schema import REQUIRED, in_range, nonneg, positive, spec
+from cdr_rt.schema import REQUIRED, in_range, nonneg, positive, spec
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from ..schema import Vec, in_range, nonneg, positive, spec
+from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
-"""Run-file section `supervision:`: the thresholds of cdr_rt.supervision (the bus, the host, the drives' numbers).
+"""Run-file section `supervision:`: the thresholds of cdr_rt.rt.supervision (the bus, the host, the drives' numbers).
 
-Every detector here faults to the safe state (cdr_rt.safety latches it; only an explicit reset
+Every detector here faults to the safe state (cdr_rt.rt.safety latches it; only an explicit reset
 clears it). The defaults ride through what a healthy robot on this project's buses does (a
 general-purpose kernel's 5-70 ms stalls, a stray error frame, the admitted bus load) and trip on
 what the issue-18 scenarios inject (`cdr-rt faults`, docs/reliability.md says what and why).
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..schema import Vec, in_range, nonneg, positive, spec
+from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
 @dataclass(frozen=True)

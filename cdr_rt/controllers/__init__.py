@@ -1,12 +1,12 @@
 """Controllers: pure math on arrays (..., n_joints). A new controller is a new file plus one `register` line."""
 
-from .base import Controller, Measurement, Reference
-from .pid import Pid
-from .pid_nftsm import PidNftsm
-from .registry import REGISTRY, make_controller, make_default, register
-from .tde_pd import TdePd
-from .van_pid_nftsm import VanPidNftsm
-from .wang_nftsm import WangNftsm
+from cdr_rt.controllers.base import Controller, Measurement, Reference
+from cdr_rt.controllers.pid import Pid
+from cdr_rt.controllers.pid_nftsm import PidNftsm
+from cdr_rt.controllers.registry import REGISTRY, make_controller, make_default, register
+from cdr_rt.controllers.tde_pd import TdePd
+from cdr_rt.controllers.van_pid_nftsm import VanPidNftsm
+from cdr_rt.controllers.wang_nftsm import WangNftsm
 
 for _cls in (PidNftsm, WangNftsm, VanPidNftsm, TdePd, Pid):
     register(_cls)

@@ -15,8 +15,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..estimation import EstimationConfig
-from .tde import TimeDelayEstimator
+from cdr_rt.controllers.tde import TimeDelayEstimator
+from cdr_rt.estimation import EstimationConfig
 
 
 class Measurement:

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import Controller, Measurement, Reference
+from cdr_rt.controllers.base import Controller, Measurement, Reference
 
 log = logging.getLogger(__name__)
 

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..schema import Vec, nonneg, positive, spec
-from .base import Controller, Measurement, Reference
+from cdr_rt.controllers.base import Controller, Measurement, Reference
+from cdr_rt.schema import Vec, nonneg, positive, spec
 
 
 @dataclass(frozen=True)

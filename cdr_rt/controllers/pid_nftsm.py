@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..schema import Vec, in_range, nonneg, positive, spec
-from .base import Controller, Measurement, Reference, integrate, limit_direction
-from .nftsm import lambdas, surface
+from cdr_rt.controllers.base import Controller, Measurement, Reference, integrate, limit_direction
+from cdr_rt.controllers.nftsm import lambdas, surface
+from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from ..estimation import EstimationConfig
-from .base import Controller, params_as_arrays
+from cdr_rt.controllers.base import Controller, params_as_arrays
+from cdr_rt.estimation import EstimationConfig
 
 REGISTRY: dict[str, type[Controller]] = {}
 

@@ -10,7 +10,7 @@ from collections import deque
 
 import numpy as np
 
-from ..estimation import FilterConfig, LowPass
+from cdr_rt.estimation import FilterConfig, LowPass
 
 
 class TimeDelayEstimator:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..schema import Vec, positive, spec
-from .base import Controller, Measurement, Reference
+from cdr_rt.controllers.base import Controller, Measurement, Reference
+from cdr_rt.schema import Vec, positive, spec
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ from typing import Literal
 
 import numpy as np
 
-from ..schema import Vec, in_range, nonneg, positive, spec
-from .base import Controller, Measurement, Reference, integrate, limit_direction
+from cdr_rt.controllers.base import Controller, Measurement, Reference, integrate, limit_direction
+from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
 @dataclass(frozen=True)

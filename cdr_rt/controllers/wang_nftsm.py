@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..schema import Vec, in_range, positive, spec
-from .base import Controller, Measurement, Reference, sig
-from .nftsm import lambdas, surface
+from cdr_rt.controllers.base import Controller, Measurement, Reference, sig
+from cdr_rt.controllers.nftsm import lambdas, surface
+from cdr_rt.schema import Vec, in_range, positive, spec
 
 
 @dataclass(frozen=True)

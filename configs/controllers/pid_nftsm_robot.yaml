@@ -29,9 +29,9 @@ gains:
   # paper's elbow 0.15 (77 %) lost it on emulated and real wall-clock jitter.
   mbar: [0.15, 0.09]
 # The estimation a real encoder and the bus's delays need (docs/accuracy.md): a Kalman filter with the
-# applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimators/kalman.py),
+# applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimation/kalman.py),
 # the law fed the state and reference at the instant its torque acts (predict: CiA 402's next SYNC, on
-# arrival for MIT and ODrive; cdr_rt/estimators/predict.py), Nhat low-passed at 150 Hz (without it the
+# arrival for MIT and ODrive; cdr_rt/estimation/predict.py), Nhat low-passed at 150 Hz (without it the
 # loop loses the robot within two seconds). The filters of the paper's form (backward differences + low-pass):
 # pid_nftsm_robot_filters.yaml.
 estimation:

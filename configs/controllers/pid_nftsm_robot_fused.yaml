@@ -1,7 +1,7 @@
 purpose: robot
 # The default controller with the joint and motor encoders fused (drives that report both).
 # pid_nftsm_robot.yaml's gains, Mbar, predictor and Nhat filter; the position the Kalman filter runs
-# on is the two encoders' fusion (cdr_rt/estimators/fused.py, a complementary filter: the 17-bit joint
+# on is the two encoders' fusion (cdr_rt/estimation/fused.py, a complementary filter: the 17-bit joint
 # encoder below 20 Hz, the 10x finer motor encoder's increments above). The cleaner position lets the
 # filter run at 150 Hz instead of 70 (on the joint encoder alone 150 Hz triples the error). It needs
 # drives that report the motor encoder beside the joint's position: CiA 402 with
@@ -36,9 +36,9 @@ gains:
   # paper's elbow 0.15 (77 %) lost it on emulated and real wall-clock jitter.
   mbar: [0.15, 0.09]
 # The estimation a real encoder and the bus's delays need (docs/accuracy.md): a Kalman filter with the
-# applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimators/kalman.py),
+# applied torque as its model's input (qdd = tau/J + f, J the joint's inertia; cdr_rt/estimation/kalman.py),
 # the law fed the state and reference at the instant its torque acts (predict: CiA 402's next SYNC, on
-# arrival for MIT and ODrive; cdr_rt/estimators/predict.py), Nhat low-passed at 150 Hz (without it the
+# arrival for MIT and ODrive; cdr_rt/estimation/predict.py), Nhat low-passed at 150 Hz (without it the
 # loop loses the robot within two seconds). The filters of the paper's form (backward differences + low-pass):
 # pid_nftsm_robot_filters.yaml.
 estimation:

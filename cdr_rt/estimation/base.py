@@ -1,0 +1,253 @@
+"""The shell every model-based estimator shares: shapes, time steps, long gaps, the torque input.
+
+Each estimator's arithmetic is one scalar step function (a loop over the flattened joints),
+written so that numba (the optional `sim` extra) compiles it to machine code; without numba the
+same function runs as plain Python: the same numbers, slower. The control loop calls `update`
+once per cycle on 2 joints, a study once per period on a (batch, joints) array; both go through
+the same step, so a batch row equals the same run done alone.
+
+Conventions (one per estimator, shared here):
+- `q` is the sample of this cycle; `dt` the time since the previous one (scalar or per joint;
+  None = the nominal period; a non-positive or non-finite dt also reads as the nominal period,
+  like the loop's repeated frames).
+- A long gap (dt > max_gap_periods * T, e.g. a stalled host) is not differentiated across: the
+  joint is re-seeded at the new sample, its velocity set to the mean velocity over the gap
+  ((q - q_prev) / dt, accurate because the baseline is long), its acceleration to zero; a
+  torque-driven observer keeps its estimate of the lumped dynamics N (a slowly varying state by
+  its model, and the gap says nothing against it). Kalman covariances restart at steady state.
+- `tau` is the torque that acted over the last interval. A torque-driven observer uses it as the
+  known input of its model, delayed by `torque_delay` samples where the measurement lags the
+  torque (a delayed sensor, a drive that reports the position sampled when the last command was
+  applied), and reports qdd = b0 * tau + f, the acceleration that pairs with this very torque in
+  the TDE (eq 18): Nhat = tau - Mbar qdd = -Mbar f, its own estimate of N, for any TDE delay L.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+_JIT: dict[Callable, Callable] = {}
+_F8 = np.dtype(np.float64)
+_WARNED = False
+
+
+def compiled(fn: Callable) -> Callable:
+    """fn compiled by numba (cached on disk), or fn itself where numba is not installed."""
+    global _WARNED
+    if fn in _JIT:
+        return _JIT[fn]
+    try:
+        from numba import njit  # noqa: PLC0415 - the optional `sim` extra
+    except ImportError:  # pragma: no cover - exercised only without the extra
+        if not _WARNED:
+            log.warning("numba is not installed: estimators run in plain Python (install the 'sim' extra)")
+            _WARNED = True
+        out = fn
+    else:
+        out = njit(cache=True, fastmath=False)(fn)
+    _JIT[fn] = out
+    return out
+
+
+def per_joint(values, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """A config value (scalar or one per joint) as a flat array over a (..., n) shape."""
+    a = np.asarray(values, dtype=float)
+    while a.ndim > len(shape) and a.shape[0] == 1:   # (1, n) for a single run's (n,)
+        a = a[0]
+    try:
+        return np.ascontiguousarray(np.broadcast_to(a, shape)).reshape(-1).copy()
+    except ValueError:
+        raise ValueError(f"{name}: {a.size} values do not fit joints shaped {shape}") from None
+
+
+def carry_step(z, out, u, b0, tau_j, dt, period, max_gap, q_now, first):
+    """One interval of the carry over torque_delay (q_now, out[0] = qd advanced under tau_j with the
+    model's f = out[1] - b0 u held); first: start from the estimate at the sample (z[0], z[1])."""
+    for i in range(u.shape[0]):
+        h = dt[i]
+        if not (h > 0.0 and h <= max_gap):
+            h = period
+        if first:
+            q_now[i] = z[0, i]
+            out[0, i] = z[1, i]
+        a = out[1, i] - b0[i] * u[i] + b0[i] * tau_j[i]
+        v = out[0, i]
+        q_now[i] += h * v + 0.5 * h * h * a
+        out[0, i] = v + h * a
+
+
+class KernelEstimator:
+    """Common state handling for an estimator whose step is a compiled kernel.
+
+    Subclasses set ROWS (state rows per joint), build `self._p` (parameter rows, flat over the
+    joints) in `_params`, seed the state in `_seed`, and name their step function in STEP with
+    signature step(z, p, q, dt, u_model, u_pair, out, period, max_gap).
+    """
+
+    METHOD = ""
+    ROWS = 4
+    fuses_motor = False            # takes no motor encoder beside the sample (cdr_rt.estimation.fused does)
+
+    def observe_motor(self, q_motor, fresh=None) -> None:
+        """Only a fusing estimator (fuses_motor) takes the motor encoder."""
+        raise TypeError(f"{type(self).__name__} does not fuse a motor encoder")
+    cfg: Any = None
+    STEP: Callable = staticmethod(lambda *a: None)
+    torque_input = False
+
+    def __init__(self, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
+                 mbar: np.ndarray | None = None):
+        self.period = float(period)
+        self.max_gap = float(max_gap_periods) * self.period
+        self.torque_delay = int(torque_delay)
+        self.mbar = None if mbar is None else np.asarray(mbar, dtype=float)
+        if self.torque_input and self.mbar is None and getattr(self.cfg, "inertia", None) is None:
+            raise ValueError(f"estimation.{self.METHOD}.torque_input: true needs estimation.{self.METHOD}.inertia or "
+                             "the law's Mbar (tau = Mbar qdd + N, eq 4); this controller has no Mbar")
+        if self.torque_input and self.mbar is not None and not np.all(self.mbar > 0):
+            raise ValueError(f"estimation.method {self.METHOD!r}: Mbar must be > 0, got {self.mbar}")
+        self._step = compiled(type(self).STEP)
+        self._carry = compiled(carry_step)
+        self._z: np.ndarray | None = None
+        self._q_now: np.ndarray | None = None
+        self._shape: tuple[int, ...] = ()
+        self._tau_hist: list[np.ndarray] = []
+        self.qd: np.ndarray = np.zeros(0)      # the last estimate (empty before the first reset)
+        self.qdd: np.ndarray = np.zeros(0)
+        self._warm()
+
+    # ---------------------------------------------------------------- subclass hooks
+    def _params(self, shape: tuple[int, ...], b0: np.ndarray) -> np.ndarray:
+        """Parameter rows (rows, joints) for joints shaped `shape`; b0 = 1/Mbar or 0, flat."""
+        raise NotImplementedError
+
+    def _seed(self, z: np.ndarray, p: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None:
+        z[0], z[1], z[2], z[3] = q, qd, qdd, q
+
+    # ---------------------------------------------------------------- interface
+    def reset(self, q, qd=None, qdd=None) -> None:
+        """Start at a known state (q, qd, qdd), no start-up transient; the torque before it is taken as 0."""
+        q = np.array(q, dtype=float)
+        shape = q.shape
+        qf = q.reshape(-1)
+        qdf = np.zeros_like(qf) if qd is None else per_joint(qd, shape, "qd")
+        qddf = np.zeros_like(qf) if qdd is None else per_joint(qdd, shape, "qdd")
+        if shape != self._shape or self._z is None:
+            self._shape = shape
+            self._b0flat = self._b0(shape)
+            self._p = self._params(shape, self._b0flat)
+            self._nominal = np.full(qf.size, self.period)
+            self._zero = np.zeros(qf.size)
+        z = np.zeros((self.ROWS, qf.size))
+        self._seed(z, self._p, qf, qdf, qddf)
+        self._z = z
+        self._tau_hist = [self._zero.copy() for _ in range(self.torque_delay)]
+        self._q_now = None
+        self.qd, self.qdd = qdf.reshape(shape), qddf.reshape(shape)
+
+    def update(self, q, dt=None, tau=None) -> tuple[np.ndarray, np.ndarray]:
+        """Advance by one sample q taken dt after the previous one; tau = the torque of the last interval."""
+        if self._z is None:
+            self.reset(q)
+            return self.qd, self.qdd
+        shape = self._shape
+        # the control loop's lean path: float arrays of the reset shape go to the kernel as they are
+        if type(q) is np.ndarray and q.shape == shape and q.ndim == 1 and q.dtype is _F8:
+            qf = q
+        else:
+            qf = self._flat(q, "q")
+        if dt is None:
+            dtf = self._nominal
+        elif np.ndim(dt) == 0:
+            dtf = np.full(qf.size, float(dt))
+        else:
+            dtf = self._flat(dt, "dt")   # (a read-only broadcast view would make numba compile a 2nd signature)
+        if tau is None:
+            u = self._zero
+        elif type(tau) is np.ndarray and tau.shape == shape and tau.ndim == 1 and tau.dtype is _F8:
+            u = tau
+        else:
+            u = self._flat(tau, "tau")
+        if self.torque_delay:
+            self._tau_hist.append(u.copy())
+            u_model = self._tau_hist.pop(0)
+        else:
+            u_model = u
+        out = np.empty((2, qf.size))
+        self._step(self._z, self._p, qf, dtf, u_model, u, out, self.period, self.max_gap)
+        if self.torque_delay:
+            # the sample is torque_delay intervals old: carry (q, qd) over them through the model with the
+            # torques that acted since (oldest first), exact for the model's constant f
+            q_now = np.empty(qf.size)
+            carry = self._carry
+            carry(self._z, out, u, self._b0flat, self._tau_hist[0], dtf, self.period, self.max_gap, q_now, 1)
+            for tau_j in self._tau_hist[1:]:
+                carry(self._z, out, u, self._b0flat, tau_j, dtf, self.period, self.max_gap, q_now, 0)
+            self._q_now = q_now.reshape(shape)
+        if len(shape) == 1:
+            self.qd, self.qdd = out[0], out[1]
+        else:
+            self.qd, self.qdd = out[0].reshape(shape), out[1].reshape(shape)
+        return self.qd, self.qdd
+
+    @property
+    def q(self) -> np.ndarray | None:
+        """The position estimate at the current instant: the filtered sample, carried over torque_delay
+        intervals (the law uses the raw sample today; with a delayed sensor this one is not late)."""
+        if self._z is None:
+            return None
+        if self.torque_delay and self._q_now is not None:
+            return self._q_now.copy()
+        return self._z[0].reshape(self._shape).copy()
+
+    # ---------------------------------------------------------------- helpers
+    def _flat(self, a, name: str) -> np.ndarray:
+        if type(a) is not np.ndarray or a.dtype != np.float64 or not a.flags.c_contiguous:
+            a = np.ascontiguousarray(a, dtype=np.float64)
+        if a.shape != self._shape:
+            try:
+                a = np.ascontiguousarray(np.broadcast_to(a, self._shape))
+            except ValueError:
+                raise ValueError(f"{name} shaped {a.shape}, the estimator was reset with {self._shape}") from None
+        return a.reshape(-1)
+
+    def _b0(self, shape: tuple[int, ...]) -> np.ndarray:
+        """b0 = 1/J per joint, J the configured inertia or the law's Mbar (tau = Mbar qdd + N, eq 4); 0 without
+        torque."""
+        if not self.torque_input:
+            return np.zeros(int(np.prod(shape)))
+        inertia = getattr(self.cfg, "inertia", None)
+        if inertia is not None:
+            return 1.0 / per_joint(inertia, shape, f"{self.METHOD}.inertia")
+        return 1.0 / per_joint(self.mbar, shape, "mbar")
+
+    def _warm(self) -> None:
+        """Compile (or load) the kernel now, not in the first cycle of a real-time run."""
+        cfg = getattr(self, "cfg", None)
+        n = max([len(v) for v in vars(cfg).values() if isinstance(v, tuple)] + [1]) if cfg is not None else 1
+        p = self._params((n,), np.full(n, 1.0 if self.torque_input else 0.0))
+        z = np.zeros((self.ROWS, p.shape[1]))
+        self._seed(z, p, np.zeros(p.shape[1]), np.zeros(p.shape[1]), np.zeros(p.shape[1]))
+        v = np.zeros(p.shape[1])
+        self._step(z, p, v, np.full(p.shape[1], self.period), v, v, np.empty((2, p.shape[1])),
+                   self.period, self.max_gap)
+        self._carry(z, np.zeros((2, p.shape[1])), v, v, v, np.full(p.shape[1], self.period), self.period,
+                    self.max_gap, np.empty(p.shape[1]), 1)
+
+
+
+class ModelEstimator(KernelEstimator):
+    """A kernel estimator with a model of the joint (ESO, Levant, Kalman): its configuration section,
+    and the applied torque as a known input where that section says so."""
+
+    def __init__(self, cfg: Any, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
+                 mbar: np.ndarray | None = None):
+        self.cfg = cfg
+        self.torque_input = cfg.torque_input
+        super().__init__(period, max_gap_periods, torque_delay, mbar)
