@@ -141,3 +141,38 @@ def test_a_wheel_runs_from_an_empty_folder(installed, tmp_path):
     assert summary["cycles"] > 0 and summary["loop"]["cycles"] > 0 and summary["controller"] == "pid_nftsm"
     took["commands"] = time.monotonic() - t0
     print("packaging test took: " + ", ".join(f"{k} {v:.1f} s" for k, v in took.items()))
+
+
+
+_SIM_MODULES = """
+import json, sys
+from pathlib import Path
+from cdr_rt.config import load_run
+import cdr_rt.service.daemon
+from cdr_rt.service.launch import launch
+sim = lambda: sorted(m for m in sys.modules if m.split('.')[0] == 'sim_bus')
+before = sim()
+launch(load_run(Path(sys.argv[1]))).close()
+print(json.dumps([before, sim()]))
+"""
+
+
+@pytest.mark.parametrize(("interface", "clock"), [("virtual", "realtime"), ("cdr_sim", "lockstep")])
+def test_the_simulator_is_imported_only_by_a_run_on_it(tmp_path, interface, clock):
+    """The hardware daemon does not load the simulator: importing the daemon and launching a run on a
+    non-sim bus leave sim_bus out of sys.modules; a run on cdr_sim does load it (the check can fail)."""
+    robot = (CONFIGS / "robots" / "paper_2dof.yaml").read_text()
+    (tmp_path / "robot.yaml").write_text(robot.replace("interface: cdr_sim", f"interface: {interface}  #"))
+    (tmp_path / "run.yaml").write_text(f"robot: {tmp_path / 'robot.yaml'}\n"
+                                       f"controller: {CONFIGS / 'controllers' / 'pid.yaml'}\n"
+                                       f"case: {CONFIGS / 'cases' / 'case1.yaml'}\n"
+                                       f"loop: {{period: 0.001, clock: {clock}}}\n")
+    out = subprocess.run([sys.executable, "-c", _SIM_MODULES, str(tmp_path / "run.yaml")], capture_output=True,
+                         text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    before, after = json.loads(out.stdout.strip().splitlines()[-1])
+    assert before == []
+    if interface == "virtual":
+        assert after == []
+    else:
+        assert "sim_bus.world" in after

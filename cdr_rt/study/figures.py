@@ -12,11 +12,12 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cdr_rt.study.runner import StudyResult
+if TYPE_CHECKING:     # the study's runner drives the simulator: a daemon drawing a recording never loads it
+    from cdr_rt.study.runner import StudyResult
 
 DEG = 180.0 / np.pi
 NAMES = {"pid_nftsm": "proposed", "wang_nftsm": "TDE-NFTSM (Y. Wang)", "van_pid_nftsm": "PID-NFTSM (M. Van)",
