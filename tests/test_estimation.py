@@ -13,7 +13,6 @@ Error bounds on synthetic signals are stated from each estimator's own theory, n
 Told the nominal period instead of the jittered samples' own dt, every estimator's error at least doubles.
 """
 
-import importlib.util
 import math
 
 import numpy as np
@@ -26,7 +25,6 @@ from cdr_rt.estimation import (
     EstimationConfig,
     ExtendedStateObserver,
     FilterConfig,
-    FilterKernel,
     KalmanConfig,
     KalmanFilter,
     LevantConfig,
@@ -479,29 +477,34 @@ def test_a_shape_mismatch_is_a_clear_error():
         est.update(np.zeros(3))
 
 
-def test_the_compiled_filters_equal_the_numpy_differentiator():
-    """make_estimator's `filters` where numba is installed is a kernel; it equals Differentiator
-    (the numpy reference) to 1e-12 on jittered, quantised samples with a long gap in them."""
-
-    if importlib.util.find_spec("numba") is None:
-        pytest.skip("numba (the 'sim' extra) is not installed: only the numpy path exists")
-
+def test_the_filters_step_is_the_tested_lowpass_on_the_differences():
+    """`filters`' compiled step low-passes the backward differences with the filters whose DC gain,
+    cutoff and start-up are tested above (LowPass, the same coefficients): to 1e-12 on jittered,
+    quantised samples, and a joint after a long gap restarts at the mean velocity with qdd = 0."""
     for vel, acc in ((FilterConfig(order=2, cutoff_hz=70.0), FilterConfig()),
-                     (FilterConfig(order=1, cutoff_hz=50.0), FilterConfig(order=2, cutoff_hz=100.0)),
-                     (FilterConfig(), FilterConfig())):
+                     (FilterConfig(order=1, cutoff_hz=50.0), FilterConfig(order=2, cutoff_hz=100.0))):
         cfg = EstimationConfig(velocity_filter=vel, acceleration_filter=acc)
-        ref, fast = Differentiator(cfg, T), FilterKernel(cfg, T, cfg.max_gap_periods)
+        est = Differentiator(cfg, T)
+        lp_v, lp_a = LowPass(vel, T), LowPass(acc, T)
         rng = np.random.default_rng(1)
-        q0 = np.array([0.1, -0.2])
-        ref.reset(q0, np.array([0.5, 0.0]))
-        fast.reset(q0, np.array([0.5, 0.0]))
+        q_prev, qd_prev = 0.1, 0.5
+        est.reset(np.array([q_prev]), np.array([qd_prev]))
+        lp_v.reset(np.array([qd_prev]))
+        lp_a.reset(np.array([0.0]))
         t, worst = 0.0, 0.0
-        for k in range(3000):
-            dt = np.array([T, T]) * (1 + 0.3 * rng.uniform(-1, 1, 2))
-            if k == 1500:
-                dt = np.array([0.05, T])          # a 50 ms gap on one joint
+        for _ in range(3000):
+            dt = T * (1 + 0.3 * rng.uniform(-1, 1))
             t += dt
-            q = np.floor(np.sin(3 * t) / 1e-5) * 1e-5
-            a, b = ref.update(q, dt), fast.update(q, dt)
-            worst = max(worst, float(np.abs(a[0] - b[0]).max()), float(np.abs(a[1] - b[1]).max()))
-        assert worst <= 1e-12 * 1e3, (vel, acc, worst)     # 1e-12 of the ~1e3 rad/s^2 scale
+            q = math.floor(math.sin(3 * t) / 1e-5) * 1e-5
+            qd, qdd = est.update(np.array([q]), np.array([dt]))
+            ref_qd = lp_v(np.array([(q - q_prev) / dt]))
+            ref_qdd = lp_a((ref_qd - qd_prev) / dt)
+            q_prev, qd_prev = q, float(ref_qd[0])
+            worst = max(worst, abs(qd[0] - ref_qd[0]), abs(qdd[0] - ref_qdd[0]) / 1e3)
+        assert worst <= 1e-12, (vel, acc, worst)     # qdd: 1e-12 of its ~1e3 rad/s^2 scale
+        qd, qdd = est.update(np.array([q_prev + 0.01]), np.array([0.05]))
+        assert qd[0] == pytest.approx(0.01 / 0.05, rel=1e-12) and qdd[0] == 0.0
+        # and its filters restart at steady state there: a constant velocity afterwards passes unchanged
+        for k in range(1, 20):
+            qd, qdd = est.update(np.array([q_prev + 0.01 + 0.2 * k * T]))
+        assert qd[0] == pytest.approx(0.2, rel=1e-9) and qdd[0] == pytest.approx(0.0, abs=1e-6)

@@ -1,4 +1,4 @@
-"""The shell every model-based estimator shares: shapes, time steps, long gaps, the torque input.
+"""The one base of every estimator: shapes, time steps, long gaps, the torque input.
 
 Each estimator's arithmetic is one scalar step function (a loop over the flattened joints),
 written so that numba (the optional `sim` extra) compiles it to machine code; without numba the
@@ -24,6 +24,7 @@ Conventions (one per estimator, shared here):
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -32,6 +33,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None   # the `sim` extra: compiled estimators
 _JIT: dict[Callable, Callable] = {}
 _F8 = np.dtype(np.float64)
 _WARNED = False
@@ -93,13 +95,17 @@ class KernelEstimator:
     METHOD = ""
     ROWS = 4
     fuses_motor = False            # takes no motor encoder beside the sample (cdr_rt.estimation.fused does)
+    # the predictor (cdr_rt.estimation.predict) advances the stage's sample over the whole horizon: the
+    # estimate carries nothing past the sample (False: it starts from .q, carried over torque_delay)
+    predict_from_sample = False
+    cfg: Any = None
+    inertia: Any = None            # the model's inertia J per joint (b0 = 1/J); None = the law's Mbar
+    STEP: Callable = staticmethod(lambda *a: None)
+    torque_input = False
 
     def observe_motor(self, q_motor, fresh=None) -> None:
         """Only a fusing estimator (fuses_motor) takes the motor encoder."""
         raise TypeError(f"{type(self).__name__} does not fuse a motor encoder")
-    cfg: Any = None
-    STEP: Callable = staticmethod(lambda *a: None)
-    torque_input = False
 
     def __init__(self, period: float, max_gap_periods: float = 10.0, torque_delay: int = 0,
                  mbar: np.ndarray | None = None):
@@ -107,7 +113,7 @@ class KernelEstimator:
         self.max_gap = float(max_gap_periods) * self.period
         self.torque_delay = int(torque_delay)
         self.mbar = None if mbar is None else np.asarray(mbar, dtype=float)
-        if self.torque_input and self.mbar is None and getattr(self.cfg, "inertia", None) is None:
+        if self.torque_input and self.mbar is None and self.inertia is None:
             raise ValueError(f"estimation.{self.METHOD}.torque_input: true needs estimation.{self.METHOD}.inertia or "
                              "the law's Mbar (tau = Mbar qdd + N, eq 4); this controller has no Mbar")
         if self.torque_input and self.mbar is not None and not np.all(self.mbar > 0):
@@ -222,14 +228,13 @@ class KernelEstimator:
         torque."""
         if not self.torque_input:
             return np.zeros(int(np.prod(shape)))
-        inertia = getattr(self.cfg, "inertia", None)
-        if inertia is not None:
-            return 1.0 / per_joint(inertia, shape, f"{self.METHOD}.inertia")
+        if self.inertia is not None:
+            return 1.0 / per_joint(self.inertia, shape, f"{self.METHOD}.inertia")
         return 1.0 / per_joint(self.mbar, shape, "mbar")
 
     def _warm(self) -> None:
         """Compile (or load) the kernel now, not in the first cycle of a real-time run."""
-        cfg = getattr(self, "cfg", None)
+        cfg = self.cfg
         n = max([len(v) for v in vars(cfg).values() if isinstance(v, tuple)] + [1]) if cfg is not None else 1
         p = self._params((n,), np.full(n, 1.0 if self.torque_input else 0.0))
         z = np.zeros((self.ROWS, p.shape[1]))
@@ -241,7 +246,6 @@ class KernelEstimator:
                     self.max_gap, np.empty(p.shape[1]), 1)
 
 
-
 class ModelEstimator(KernelEstimator):
     """A kernel estimator with a model of the joint (ESO, Levant, Kalman): its configuration section,
     and the applied torque as a known input where that section says so."""
@@ -250,4 +254,5 @@ class ModelEstimator(KernelEstimator):
                  mbar: np.ndarray | None = None):
         self.cfg = cfg
         self.torque_input = cfg.torque_input
+        self.inertia = cfg.inertia
         super().__init__(period, max_gap_periods, torque_delay, mbar)

@@ -1,10 +1,16 @@
-"""`method: filters` as a compiled kernel: the same backward differences and low-pass filters as
-`cdr_rt.estimation.Differentiator` (which stays the numpy reference; tests/test_estimation.py
-holds the two to 1e-12), one call per sample for all joints instead of ~15 numpy calls.
+"""`method: filters` (the default): backward differences of the encoder position, each optionally low-passed.
 
-qd = LPF_v((q_k - q_{k-1}) / dt), qdd = LPF_a((qd_k - qd_{k-1}) / dt); across a gap longer than
-max_gap the joint restarts at the mean velocity over the gap with qdd = 0 and its filters at
-steady state there.
+qd = LPF_v((q_k - q_{k-1}) / dt) and qdd = LPF_a((qd_k - qd_{k-1}) / dt). With both filters off,
+qdd is the paper's (q(t) - 2 q(t-T) + q(t-2T)) / T^2 of eq (18), which multiplies the encoder's
+quantisation by 1/T^2; the paper notes a small Mbar or a low-pass filter suppress it, and where the
+filter sits (on qd/qdd here, or on Nhat as a whole: `LowPass` in the TDE law) matters, so both are
+offered. Across a long gap (dt > max_gap_periods T) a joint is re-seeded: qd = (q_k - q_{k-1}) / dt,
+the mean over the gap, qdd = 0, its filters at steady state there (a difference across the gap is
+not an acceleration).
+
+The low-pass filters: order 1 exact-pole, order 2 a bilinear biquad with frequency prewarping (so
+the cutoff is where configured), in direct form II transposed. `lowpass_coeffs` is their one
+definition, shared by the compiled step here and by `LowPass` (the TDE's filter on Nhat).
 """
 
 from __future__ import annotations
@@ -21,8 +27,8 @@ ROWS = 8
 PR = 7
 
 
-def _lp_coeffs(cfg, period: float) -> list[float]:
-    """The coefficients of estimation.LowPass for this FilterConfig (order 0, 1 or 2)."""
+def lowpass_coeffs(cfg, period: float) -> list[float]:
+    """[order, alpha, b0, b1, b2, a1, a2] of the low-pass a FilterConfig names (order 0, 1 or 2)."""
     if cfg.order == 1:
         return [1.0, 1.0 - math.exp(-2.0 * math.pi * cfg.cutoff_hz * period), 0, 0, 0, 0, 0]
     if cfg.order == 2:
@@ -33,6 +39,62 @@ def _lp_coeffs(cfg, period: float) -> list[float]:
         return [2.0, 0.0, wc * wc / a0, 2 * wc * wc / a0, wc * wc / a0, (2 * wc * wc - 2 * k * k) / a0,
                 (k * k - 2 * z * wc * k + wc * wc) / a0]
     return [0.0] * PR
+
+
+class LowPass:
+    """One discrete low-pass filter over arrays, state per element (the TDE law's filter on Nhat).
+
+    order, alpha (order 1), b, a1, a2 (order 2) and the states _y, _z1, _z2 are read by the
+    control laws' compiled kernels (cdr_rt.controllers.lean)."""
+
+    def __init__(self, cfg, period: float):
+        self.order = cfg.order
+        self._y: np.ndarray | None = None
+        c = lowpass_coeffs(cfg, period)
+        if cfg.order == 1:
+            self.alpha = c[1]
+        elif cfg.order == 2:
+            self.b = np.array(c[2:5])
+            self.a1, self.a2 = c[5], c[6]
+
+    def reset(self, x: np.ndarray) -> None:
+        """Start at steady state on x (no start-up transient)."""
+        x = np.asarray(x, dtype=float)
+        if self.order == 1:
+            self._y = x.copy()
+        elif self.order == 2:
+            # Direct form II transposed states at steady state for constant input x.
+            b0, b1, b2 = self.b
+            self._y = x.copy()
+            self._z1 = x * (1.0 - b0)
+            self._z2 = x * (b2 - self.a2)
+
+    def state(self) -> dict:
+        """The filter's state, for a dry run that must leave no trace (bumpless starts)."""
+        return {k: (v.copy() if isinstance(v, np.ndarray) else v)
+                for k, v in vars(self).items() if k in ("_y", "_z1", "_z2")}
+
+    def restore(self, st: dict) -> None:
+        for k, v in st.items():
+            setattr(self, k, v)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if self.order == 0:
+            return x
+        if self._y is None:
+            self.reset(x)
+            assert self._y is not None
+            return self._y.copy()
+        if self.order == 1:
+            y = self._y
+            y += self.alpha * (x - y)
+            return y.copy()
+        b0, b1, b2 = self.b
+        y = b0 * x + self._z1
+        self._z1 = b1 * x - self.a1 * y + self._z2
+        self._z2 = b2 * x - self.a2 * y
+        self._y = y
+        return y
 
 
 def filters_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
@@ -80,17 +142,20 @@ def filters_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
         out[1, i] = qdd
 
 
-class FilterKernel(KernelEstimator):
-    """Differentiator's math, compiled (numba); chosen by make_estimator where numba is installed."""
+class Differentiator(KernelEstimator):
+    """`method: filters`: backward differences, low-passed as configured (one compiled step per sample)."""
 
     METHOD = "filters"
     ROWS = ROWS
     STEP = staticmethod(filters_step)
+    predict_from_sample = True
 
-    def __init__(self, cfg, period: float, max_gap_periods: float = 10.0):
+    def __init__(self, cfg, period: float, max_gap_periods: float | None = None):
+        """cfg: the EstimationConfig (its velocity_filter, acceleration_filter and, unless given,
+        max_gap_periods)."""
         self.fcfg = cfg
-        self._coeffs = _lp_coeffs(cfg.velocity_filter, period) + _lp_coeffs(cfg.acceleration_filter, period)
-        super().__init__(period, max_gap_periods, 0, None)
+        self._coeffs = lowpass_coeffs(cfg.velocity_filter, period) + lowpass_coeffs(cfg.acceleration_filter, period)
+        super().__init__(period, cfg.max_gap_periods if max_gap_periods is None else max_gap_periods, 0, None)
 
     def _params(self, shape, b0):
         n = int(np.prod(shape))
@@ -105,4 +170,8 @@ class FilterKernel(KernelEstimator):
 
     @property
     def q(self):
+        """The position estimate: the last sample."""
         return None if self._z is None else self._z[0].reshape(self._shape).copy()
+
+
+FilterKernel = Differentiator     # the name before the numpy form was dropped

@@ -36,11 +36,10 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from cdr_rt.estimation.base import compiled, per_joint
+from cdr_rt.estimation.base import KernelEstimator, compiled, per_joint
 from cdr_rt.schema import Vec, positive, spec
 
 log = logging.getLogger(__name__)
@@ -94,13 +93,15 @@ class MotorFusion:
     `update` (the estimate stage passes the cycle record's q_motor and fresh flags)."""
 
     fuses_motor = True
+    # the predictor advances the stage's sample over the whole horizon, whatever the inner estimator
+    predict_from_sample = True
     CHECK_UPDATES = 100          # updates after which a joint that never had a motor reading is warned about
 
-    def __init__(self, inner: Any, cfg: MotorEncoderConfig, period: float):
+    def __init__(self, inner: KernelEstimator, cfg: MotorEncoderConfig, period: float):
         self.inner = inner
         self.cfg = cfg
         self.period = float(period)
-        self.max_gap = getattr(inner, "max_gap", math.inf)
+        self.max_gap = inner.max_gap
         self._w = 2.0 * math.pi * np.asarray(cfg.crossover_hz, dtype=float)
         self._qm: np.ndarray | None = None       # the motor encoder with the coming sample (nan: none)
         self._fresh: np.ndarray | None = None
@@ -118,7 +119,7 @@ class MotorFusion:
     # what the loop and the predictor read of an estimator
     @property
     def torque_delay(self) -> int:
-        return getattr(self.inner, "torque_delay", 0)
+        return self.inner.torque_delay
 
     @property
     def qd(self) -> np.ndarray:

@@ -90,6 +90,7 @@ class LawInputs:
     def __call__(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, ref: Reference,
                  dt: np.ndarray | None = None, stamp: np.ndarray | None = None,
                  now: float = 0.0, t_ref: float | None = None) -> tuple[np.ndarray, Reference]:
+        """(q, ref) for the law; est: the estimator (None: none, the sample as it is)."""
         if not self.active:
             return q, ref
         h = self.lead if stamp is None else self.horizon(stamp, now)
@@ -97,7 +98,7 @@ class LawInputs:
             h_ref: float | np.ndarray = self.ref_lead
         else:
             h_ref = h if t_ref is None else min(max(now - t_ref, 0.0), self.max_lead)
-        if getattr(est, "METHOD", "filters") == "filters":         # carries nothing: all of h from the sample
+        if est is None or est.predict_from_sample:     # carries nothing past the sample: all of h from it
             return predict_position(q, qd, qdd, h), lead_reference(ref, h_ref)
         delay = est.torque_delay
         if not delay:
