@@ -255,18 +255,7 @@ def convert(tp: Any, value: Any, ctx: Ctx, checks: tuple = ()) -> Any:
     """Convert one YAML value to the field's type; on a problem record it and return _FAIL."""
     origin = get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in get_args(tp) if a is not type(None)]
-        if value is None and type(None) in get_args(tp):
-            return None
-        if len(args) == 1:
-            return convert(args[0], value, ctx, checks)
-        for a in args:  # try each without recording
-            probe = Ctx(ctx.file, ctx.lines, ctx.local, ctx.prefix, ctx.n_joints, [])
-            out = convert(a, value, probe, checks)
-            if out is not _FAIL and not probe.issues:
-                return out
-        ctx.error(f"expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
-        return _FAIL
+        return _convert_union(tp, value, ctx, checks)
     if tp == Vec:
         return _convert_vec(value, ctx, checks)
     if dataclasses.is_dataclass(tp):
@@ -278,20 +267,49 @@ def convert(tp: Any, value: Any, ctx: Ctx, checks: tuple = ()) -> Any:
             ctx.error(f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}{hint}")
             return _FAIL
         return value
-    if origin is list or origin is tuple:
-        (item,) = get_args(tp)[:1]
-        if not isinstance(value, list):
-            ctx.error(f"expected a list, got {value!r}")
-            return _FAIL
-        out = [convert(item, v, ctx.child(i), checks) for i, v in enumerate(value)]
-        return _FAIL if any(o is _FAIL for o in out) else tuple(out)
-    if origin is dict:
+    if origin is list or origin is tuple or origin is dict:
+        return _convert_container(tp, value, ctx, checks)
+    if tp in _SCALARS:
+        return _convert_scalar(tp, value, ctx, checks)
+    if tp is Any:
+        return value
+    raise TypeError(f"schema: unsupported type {tp!r}")  # programming error
+
+
+def _convert_union(tp: Any, value: Any, ctx: Ctx, checks: tuple) -> Any:
+    """Optional[X] as X or None; X | Y as the first that takes the value without an issue."""
+    args = [a for a in get_args(tp) if a is not type(None)]
+    if value is None and type(None) in get_args(tp):
+        return None
+    if len(args) == 1:
+        return convert(args[0], value, ctx, checks)
+    for a in args:  # try each without recording
+        probe = Ctx(ctx.file, ctx.lines, ctx.local, ctx.prefix, ctx.n_joints, [])
+        out = convert(a, value, probe, checks)
+        if out is not _FAIL and not probe.issues:
+            return out
+    ctx.error(f"expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    return _FAIL
+
+
+def _convert_container(tp: Any, value: Any, ctx: Ctx, checks: tuple) -> Any:
+    """A list (as a tuple) or a mapping, each item converted at its own key."""
+    if get_origin(tp) is dict:
         _, vt = get_args(tp)
         if not isinstance(value, dict):
             ctx.error(f"expected a mapping, got {value!r}")
             return _FAIL
         out = {str(k): convert(vt, v, ctx.child(str(k)), checks) for k, v in value.items()}
         return _FAIL if any(o is _FAIL for o in out.values()) else out
+    (item,) = get_args(tp)[:1]
+    if not isinstance(value, list):
+        ctx.error(f"expected a list, got {value!r}")
+        return _FAIL
+    items = [convert(item, v, ctx.child(i), checks) for i, v in enumerate(value)]
+    return _FAIL if any(o is _FAIL for o in items) else tuple(items)
+
+
+def _convert_scalar(tp: type, value: Any, ctx: Ctx, checks: tuple) -> Any:
     if tp is float:
         if not _is_number(value):
             ctx.error(f"expected a number, got {value!r}")
@@ -301,24 +319,21 @@ def convert(tp: Any, value: Any, ctx: Ctx, checks: tuple = ()) -> Any:
             ctx.error(f"must be finite, got {value!r}")
             return _FAIL
         return value if _run_checks(value, ctx, checks) else _FAIL
-    if tp is int:
-        if not isinstance(value, int) or isinstance(value, bool):
-            ctx.error(f"expected an integer, got {value!r}")
-            return _FAIL
-        return value if _run_checks(value, ctx, checks) else _FAIL
+    if tp is int and (not isinstance(value, int) or isinstance(value, bool)):
+        ctx.error(f"expected an integer, got {value!r}")
+        return _FAIL
     if tp is bool:
         if not isinstance(value, bool):
             ctx.error(f"expected true or false, got {value!r}")
             return _FAIL
         return value
-    if tp is str:
-        if not isinstance(value, str):
-            ctx.error(f"expected a string, got {value!r}")
-            return _FAIL
-        return value if _run_checks(value, ctx, checks) else _FAIL
-    if tp is Any:
-        return value
-    raise TypeError(f"schema: unsupported type {tp!r}")  # programming error
+    if tp is str and not isinstance(value, str):
+        ctx.error(f"expected a string, got {value!r}")
+        return _FAIL
+    return value if _run_checks(value, ctx, checks) else _FAIL
+
+
+_SCALARS = (float, int, bool, str)
 
 
 def _run_checks(v: Any, ctx: Ctx, checks: tuple) -> bool:
@@ -450,10 +465,3 @@ def build(cls: type, data: Any, ctx: Ctx) -> Any:
         if len(ctx.issues) > before:
             return _FAIL
     return obj
-
-
-def doc_of(cls: type) -> list[tuple[str, str, str]]:
-    """(key, type, doc) rows, for `cdr-rt check --explain` and the README."""
-    hints = typing.get_type_hints(cls)
-    return [(f.name, _type_name(hints[f.name]), f.metadata.get("doc", ""))
-            for f in dataclasses.fields(cls)]

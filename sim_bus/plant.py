@@ -280,11 +280,6 @@ class Plant:
         kernels.rk4_period(self.x, self.tau, self.dist, self.t, dt / m, m, self.p.joint, self.p.link, self.p.model)
         self.t += dt
 
-    def advance_substeps(self, m: int) -> None:
-        """Integrate m RK4 sub-steps of h under the held torque, in one kernel call."""
-        kernels.rk4_period(self.x, self.tau, self.dist, self.t, self.h, m, self.p.joint, self.p.link, self.p.model)
-        self.t += m * self.h
-
     def advance(self) -> None:
         """Integrate one period under the held torque."""
         kernels.rk4_period(self.x, self.tau, self.dist, self.t, self.h, self.substeps,
