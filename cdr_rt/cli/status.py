@@ -103,7 +103,26 @@ def _ms(hist: Any, key: str) -> str:
 
 def format_status(st: dict, socket: str | None = None) -> str:
     """The status reply as a few aligned lines: daemon, state, fault, per-joint table, loop, buses."""
-    lines = [identity(st, socket)]
+    lines = [identity(st, socket), "state:   " + _state_line(st), "fault:   " + _fault(st.get("fault"))]
+    bb = _black_box(st.get("black_box"))
+    if bb:
+        lines.append("black box: " + bb)
+    ref = _reference(st.get("reference"))
+    if ref:
+        lines.append("reference: " + ref)
+    lines += _joint_table(st)
+    lp = st.get("loop")
+    if isinstance(lp, dict):
+        lines += _loop_lines(lp)
+    mon = _monitors(st.get("monitors"))
+    if mon:
+        lines.append("watch:   " + mon)
+    lines += _bus_lines(st)
+    return "\n".join(lines)
+
+
+def _state_line(st: dict) -> str:
+    """The state, the running controller (its file, purpose, gains set live), the time and the swaps."""
     head = [str(st.get("state", "?"))]
     if st.get("controller"):
         c = f"controller {st['controller']}"
@@ -120,15 +139,11 @@ def format_status(st: dict, socket: str | None = None) -> str:
         head.append(t)
     if isinstance(st.get("swaps"), int):
         head.append(f"{st['swaps']} swap{'s' * (st['swaps'] != 1)}")
-    lines.append("state:   " + ", ".join(head))
-    lines.append("fault:   " + _fault(st.get("fault")))
-    bb = _black_box(st.get("black_box"))
-    if bb:
-        lines.append("black box: " + bb)
-    ref = _reference(st.get("reference"))
-    if ref:
-        lines.append("reference: " + ref)
+    return ", ".join(head)
 
+
+def _joint_table(st: dict) -> list[str]:
+    """One column per joint: tracking, position, error, torque, gain, safety counters (rows given only)."""
     tr: dict[str, Any] = st["tracking"] if isinstance(st.get("tracking"), dict) else {}
     per_joint: list[tuple[str, Any, str]] = [
         ("tracking error RMS [deg]", tr.get("rms_deg"), ".4f"),
@@ -146,49 +161,55 @@ def format_status(st: dict, socket: str | None = None) -> str:
                   ("reference clamped [cycles]", sf.get("reference_clamped"), "d")]
     per_joint = [r for r in per_joint if isinstance(r[1], (list, tuple)) and r[1]]
     n = max((len(v) for _, v, _ in per_joint), default=0)
-    if n:
-        lw = max(len(label) for label, _, _ in per_joint)
-        given = st.get("joints")
-        raw: list[Any] = given if isinstance(given, list) and len(given) == n else [f"joint {j + 1}" for j in range(n)]
-        names = [str(x.get("name", "?")) if isinstance(x, dict) else str(x) for x in raw]
-        w = max(11, *(len(x) + 2 for x in names))
-        lines.append(f"  {'':<{lw}}" + "".join(f"{x:>{w}}" for x in names))
-        lines += [r for label, v, fmt in per_joint if (r := _row(label, v, fmt, lw, w)) is not None]
+    if not n:
+        return []
+    lw = max(len(label) for label, _, _ in per_joint)
+    given = st.get("joints")
+    raw: list[Any] = given if isinstance(given, list) and len(given) == n else [f"joint {j + 1}" for j in range(n)]
+    names = [str(x.get("name", "?")) if isinstance(x, dict) else str(x) for x in raw]
+    w = max(11, *(len(x) + 2 for x in names))
+    return [f"  {'':<{lw}}" + "".join(f"{x:>{w}}" for x in names)] + \
+        [r for label, v, fmt in per_joint if (r := _row(label, v, fmt, lw, w)) is not None]
 
-    lp = st.get("loop")
-    if isinstance(lp, dict):
-        parts = []
-        if "overruns" in lp:
-            o = f"{lp['overruns']} overruns"
-            extra = [f"longest streak {lp['max_overrun_streak']}"] if lp.get("max_overrun_streak") else []
-            if lp.get("skipped_periods"):
-                extra.append(f"{lp['skipped_periods']} periods skipped")
-            parts.append(o + (f" ({', '.join(extra)})" if extra else ""))
-        if isinstance(lp.get("wake_s"), dict):
-            parts.append(f"wake-up late p99 {_ms(lp['wake_s'], 'p99')}, max {_ms(lp['wake_s'], 'max')}")
-        if isinstance(lp.get("cycle_s"), dict):
-            parts.append(f"cycle p99 {_ms(lp['cycle_s'], 'p99')}")
-        if isinstance(lp.get("host_cycle_s"), dict):
-            parts.append(f"host share p99 {_ms(lp['host_cycle_s'], 'p99')}")
-        if parts:
-            lines.append("loop:    " + "; ".join(parts))
-        feedback = _feedback(lp)
-        if feedback:
-            lines.append("sync:    " + feedback)
-    mon = _monitors(st.get("monitors"))
-    if mon:
-        lines.append("watch:   " + mon)
+
+def _loop_lines(lp: dict) -> list[str]:
+    """The loop's overruns and timing percentiles, and how it meets the drives' feedback."""
+    lines, parts = [], []
+    if "overruns" in lp:
+        o = f"{lp['overruns']} overruns"
+        extra = [f"longest streak {lp['max_overrun_streak']}"] if lp.get("max_overrun_streak") else []
+        if lp.get("skipped_periods"):
+            extra.append(f"{lp['skipped_periods']} periods skipped")
+        parts.append(o + (f" ({', '.join(extra)})" if extra else ""))
+    if isinstance(lp.get("wake_s"), dict):
+        parts.append(f"wake-up late p99 {_ms(lp['wake_s'], 'p99')}, max {_ms(lp['wake_s'], 'max')}")
+    if isinstance(lp.get("cycle_s"), dict):
+        parts.append(f"cycle p99 {_ms(lp['cycle_s'], 'p99')}")
+    if isinstance(lp.get("host_cycle_s"), dict):
+        parts.append(f"host share p99 {_ms(lp['host_cycle_s'], 'p99')}")
+    if parts:
+        lines.append("loop:    " + "; ".join(parts))
+    feedback = _feedback(lp)
+    if feedback:
+        lines.append("sync:    " + feedback)
+    return lines
+
+
+def _bus_lines(st: dict) -> list[str]:
+    """Per bus: its frame counters and what its supervision saw."""
     buses = st.get("buses")
-    if isinstance(buses, dict):
-        for name, b in buses.items():
-            if isinstance(b, dict):
-                counts = ", ".join(f"{k.replace('_', ' ')} {v}" + (FOREIGN if k == "foreign" else "")
-                                   for k, v in b.items())
-                lines.append(f"bus {name}: {counts}")
-                seen = _bus_supervision(st.get("monitors"), name)
-                if seen:
-                    lines.append(f"  {seen}")
-    return "\n".join(lines)
+    lines: list[str] = []
+    if not isinstance(buses, dict):
+        return lines
+    for name, b in buses.items():
+        if isinstance(b, dict):
+            counts = ", ".join(f"{k.replace('_', ' ')} {v}" + (FOREIGN if k == "foreign" else "")
+                               for k, v in b.items())
+            lines.append(f"bus {name}: {counts}")
+            seen = _bus_supervision(st.get("monitors"), name)
+            if seen:
+                lines.append(f"  {seen}")
+    return lines
 
 
 FOREIGN = " (frames no driver of this robot owns: the SYNC, other nodes)"
