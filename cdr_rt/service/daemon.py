@@ -588,6 +588,33 @@ class Daemon:
             self.stop_event.set()
 
     def main(self) -> int:
+        failed = self._open()
+        if failed is not None:
+            return failed
+        assert self.loop is not None and self.server is not None
+        self._start_telemetry()
+        for hook in self.startup_hooks:
+            hook(self)
+        self.server.start()
+        self._say(self.start_line())
+        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+        signal.signal(signal.SIGTERM, lambda *a: self.stop_event.set())
+        signal.signal(signal.SIGINT, lambda *a: self.stop_event.set())
+        signal.signal(signal.SIGHUP, lambda *a: self.hup.set())
+        ctl = threading.Thread(target=self._control_thread, name="control", daemon=True)
+        ctl.start()
+        try:
+            self._supervise(ctl)
+        finally:
+            self._shut_down(ctl)
+            for s, h in old.items():
+                signal.signal(s, h)
+            self._write_summary()
+            self._say(self.end_line())
+        return self._outcome()
+
+    def _open(self) -> int | None:
+        """The control socket, then the launched loop; EXIT_FAILED (final_line says why) if either fails."""
         run = self.run
         sock_path = run.daemon.socket or default_socket_path()
         self.identity = {"pid": os.getpid(), "run_file": self.run_path, "robot": run.robot.name, "socket": sock_path}
@@ -607,63 +634,59 @@ class Daemon:
             return EXIT_FAILED
         self.loop = self.launched.loop
         self.loop.on_fault.append(self._on_fault)
-        # one thread drains the telemetry ring for every consumer (recording, live view, extensions)
+        return None
+
+    def _start_telemetry(self) -> None:
+        """One thread drains the telemetry ring for every consumer (recording, live view, extensions)."""
+        assert self.loop is not None
         self.telemetry = TelemetryDrain(self.loop.ring)
         if self.record_path:
-            self.recorder = Recorder(self.record_path, self.loop.ring, run.daemon.record_flush,
-                                     config=run_to_plain(run))
+            self.recorder = Recorder(self.record_path, self.loop.ring, self.run.daemon.record_flush,
+                                     config=run_to_plain(self.run))
             self.telemetry.add(self.recorder)
         for make_sink in self.sink_factories:
             self.telemetry.add(make_sink(self))
         self.telemetry.start()
-        for hook in self.startup_hooks:
-            hook(self)
-        self.server.start()
-        self._say(self.start_line())
-        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
-        signal.signal(signal.SIGTERM, lambda *a: self.stop_event.set())
-        signal.signal(signal.SIGINT, lambda *a: self.stop_event.set())
-        signal.signal(signal.SIGHUP, lambda *a: self.hup.set())
-        ctl = threading.Thread(target=self._control_thread, name="control", daemon=True)
-        ctl.start()
+
+    def _shut_down(self, ctl: threading.Thread) -> None:
+        """The loop stopped and the robot safe, then every record flushed and closed, the buses last."""
+        assert self.loop is not None and self.launched is not None and self.server is not None
+        assert self.telemetry is not None
+        self.loop.request_stop()
+        ctl.join(timeout=10.0)
+        if self.status_line:          # the last status line stays on the terminal, log lines start below it
+            sys.stderr.write("\r" + self._line() + "\033[K\n")
+            sys.stderr.flush()
         try:
-            self._supervise(ctl)
-        finally:
-            self.loop.request_stop()
-            ctl.join(timeout=10.0)
-            if self.status_line:          # the last status line stays on the terminal, log lines start below it
-                sys.stderr.write("\r" + self._line() + "\033[K\n")
-                sys.stderr.flush()
+            self.loop.stop()          # torque to the safe state, drives disabled
+        except Exception:  # pragma: no cover - a vanished bus at exit
+            log.exception("safe stop")
+        self._drain_events()                      # the last events (a fault's black box) are recorded
+        for inj in self.launched.injectors:      # what the simulated bus injected, and when
+            for ev in inj.events:
+                self.telemetry.event("injected_fault", f"{inj.spec.kind}: {ev['what']}",
+                                     {**ev, "kind": inj.spec.kind, "joint": inj.spec.joint,
+                                      "dropped": inj.dropped, "injected": inj.injected})
+        for hook in self.shutdown_hooks:
             try:
-                self.loop.stop()          # torque to the safe state, drives disabled
-            except Exception:  # pragma: no cover - a vanished bus at exit
-                log.exception("safe stop")
-            self._drain_events()                      # the last events (a fault's black box) are recorded
-            for inj in self.launched.injectors:      # what the simulated bus injected, and when
-                for ev in inj.events:
-                    self.telemetry.event("injected_fault", f"{inj.spec.kind}: {ev['what']}",
-                                         {**ev, "kind": inj.spec.kind, "joint": inj.spec.joint,
-                                          "dropped": inj.dropped, "injected": inj.injected})
-            for hook in self.shutdown_hooks:
+                hook(self)
+            except Exception:  # one extension failing to close must not lose the others' data
+                log.exception("shutdown hook %r", hook)
+        self.telemetry.stop()                     # the last rows reach every sink
+        for sink in self.telemetry.sinks:
+            close = getattr(sink, "close", None)
+            if close is not None:
                 try:
-                    hook(self)
-                except Exception:  # one extension failing to close must not lose the others' data
-                    log.exception("shutdown hook %r", hook)
-            self.telemetry.stop()                     # the last rows reach every sink
-            for sink in self.telemetry.sinks:
-                close = getattr(sink, "close", None)
-                if close is not None:
-                    try:
-                        close()
-                    except Exception:  # one sink failing to close must not lose the others' data
-                        log.exception("closing %r", sink)
-            self.server.close()
-            self.notifier.notify("STOPPING=1", "STATUS=stopped")
-            self.launched.close()
-            for s, h in old.items():
-                signal.signal(s, h)
-            self._write_summary()
-            self._say(self.end_line())
+                    close()
+                except Exception:  # one sink failing to close must not lose the others' data
+                    log.exception("closing %r", sink)
+        self.server.close()
+        self.notifier.notify("STOPPING=1", "STATUS=stopped")
+        self.launched.close()
+
+    def _outcome(self) -> int:
+        """The exit code, and the final line that says it."""
+        assert self.loop is not None
         err = self.control_error
         fault = self.loop.safety.fault
         if err is not None:
@@ -671,18 +694,16 @@ class Daemon:
                 self.final_line = f"cdr-rt: startup failed, drives left disabled: {err}"
             else:
                 self.final_line = f"cdr-rt: control loop stopped by {type(err).__name__}: {err}"
-            code = EXIT_FAILED
-        elif fault is not None:
+            return EXIT_FAILED
+        if fault is not None:
             self.final_line = (f"cdr-rt: the run ended FAULTED, the robot in the safe state of {fault.cause}: "
                                f"{fault} (exit {EXIT_FAULTED})")
-            code = EXIT_FAULTED
-        else:
-            seen = len(self.loop.safety.faults_seen)
-            self.final_line = (f"cdr-rt: the run ended as asked after {self.loop.k * self.loop.T:.3f} s of loop time"
-                               + (f"; {seen} fault(s) latched and reset on the way" if seen else "")
-                               + f" (exit {EXIT_OK})")
-            code = EXIT_OK
-        return code
+            return EXIT_FAULTED
+        seen = len(self.loop.safety.faults_seen)
+        self.final_line = (f"cdr-rt: the run ended as asked after {self.loop.k * self.loop.T:.3f} s of loop time"
+                           + (f"; {seen} fault(s) latched and reset on the way" if seen else "")
+                           + f" (exit {EXIT_OK})")
+        return EXIT_OK
 
     def _supervise(self, ctl: threading.Thread) -> None:
         loop = self.loop
