@@ -45,8 +45,8 @@ MODEL_CHAIN = 2
 CHAIN_HEAD = 6   # lk[b, CHAIN_HEAD + k*n + i]: k = 0 m, 1 l, 2 lc, 3 J of link i
 
 # The chain's helpers are inlined (at n = 2 a call with its array arguments costs more than the
-# arithmetic: measured 2.5x per period) and divide without numba's zero check (M is positive
-# definite; a broken state becomes non-finite, which the study and the loop detect).
+# arithmetic: docs/simulator.md) and divide without numba's zero check (M is positive definite; a
+# broken state becomes non-finite, which the study and the loop detect).
 _CHAIN_JIT: dict[str, Any] = dict(cache=True, fastmath=False, error_model="numpy")
 
 

@@ -84,8 +84,8 @@ class _PipeEndpoint:
 
 def _child(conn, robot_cfg, case_cfg, period: float, channels: list[str]) -> None:
     # the child is a real-time process too: no cyclic garbage collection of the start-up's objects
-    # in the middle of a period. (A 0.1 ms switch interval here, as the loop's, made the parent's
-    # reads and writes slower in real time: cycle p50 229 against 76 us, 20 s runs.)
+    # in the middle of a period; it keeps the default switch interval (docs/simulator.md: the loop's
+    # short one here slows the parent's reads and writes)
     gc.collect()
     gc.freeze()
     sim = SimRobot(robot_cfg, case_cfg, period, realtime=True)

@@ -127,30 +127,13 @@ class SimRobot:
         # produced across the pipe at once, not one write per frame)
         self.after_work: list[Callable[[], None]] = []
         self._inbox: collections.deque = collections.deque()
-        n = robot.n_joints
-        self.plant = Plant.from_config(robot.plant, n, self.period,
-                                       seed=case.seed if case and seed is None else (seed or 0))
-        if case is not None:
-            self.plant.set_disturbance(case.disturbance)
-            init = case.initial
-            phi = "equilibrium" if isinstance(init.motor_deg, str) else np.radians(init.motor_deg)
-            self.plant.reset(np.radians(init.q_deg), np.radians(init.qd_deg_s), phi, np.radians(init.motor_deg_s))
-        else:
-            self.plant.reset(np.zeros(n), np.zeros(n), "equilibrium")
+        self.plant = self._make_plant(robot, case, seed)
         self.t = 0.0                  # the plant's time
         self._events: list = []       # heap of (time, seq, fn or _HostFrame)
         self._seq = itertools.count()
-        self.channels: dict[str, str] = {name: bus.channel for name, bus in robot.buses.items()}
-        self.endpoints: dict[str, list] = {ch: [] for ch in self.channels.values()}
-        self.twins = []
-        self.twins_on: dict[str, list] = {ch: [] for ch in self.channels.values()}
-        for j in robot.joints:
-            ch = self.channels[j.bus]
-            twin = TWINS[j.driver.protocol](j, self._sender(ch))
-            self.twins.append(twin)
-            self.twins_on[ch].append(twin)
+        self._make_twins(robot)
         self.brakes = robot.plant.brakes
-        self._hold: list[float | None] = [None] * n
+        self._hold: list[float | None] = [None] * robot.n_joints
         self.frame_hooks: list[Callable[[str, can.Message], can.Message | None]] = []  # fault injection
         # Lockstep timing emulation (sim_bus.timing): the host's frames reach the bus this long
         # after the clock's 'now' (its compute time), the drives' frames reach the host this long
@@ -161,24 +144,50 @@ class SimRobot:
         self._meas_t = -1.0
         self._meas = self.plant.measure()[0].copy()
         self._warm_up()
+        self._init_realtime()
+        self._power_on(robot)
+
+    def _make_plant(self, robot: RobotConfig, case: CaseConfig | None, seed: int | None) -> Plant:
+        """The plant at the case's initial state (at rest at 0, motors at equilibrium, without a case)."""
+        assert robot.plant is not None
+        n = robot.n_joints
+        plant = Plant.from_config(robot.plant, n, self.period,
+                                  seed=case.seed if case and seed is None else (seed or 0))
+        if case is not None:
+            plant.set_disturbance(case.disturbance)
+            init = case.initial
+            phi = "equilibrium" if isinstance(init.motor_deg, str) else np.radians(init.motor_deg)
+            plant.reset(np.radians(init.q_deg), np.radians(init.qd_deg_s), phi, np.radians(init.motor_deg_s))
+        else:
+            plant.reset(np.zeros(n), np.zeros(n), "equilibrium")
+        return plant
+
+    def _make_twins(self, robot: RobotConfig) -> None:
+        """One channel per bus, one twin per joint (its protocol's firmware) on its bus's channel."""
+        self.channels: dict[str, str] = {name: bus.channel for name, bus in robot.buses.items()}
+        self.endpoints: dict[str, list] = {ch: [] for ch in self.channels.values()}
+        self.twins = []
+        self.twins_on: dict[str, list] = {ch: [] for ch in self.channels.values()}
+        for j in robot.joints:
+            ch = self.channels[j.bus]
+            twin = TWINS[j.driver.protocol](j, self._sender(ch))
+            self.twins.append(twin)
+            self.twins_on[ch].append(twin)
+
+    def _init_realtime(self) -> None:
+        """The real-time world's thread, clocks and load accounting (unused in lockstep)."""
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0 = time.monotonic()                   # monotonic time of world time 0 (real time)
         self._epoch = epoch_minus_monotonic()  # frame stamps: seconds since the epoch, as python-can's
         self.overruns = 0
         self.behind_max = 0.0
-        # Real time: while the world's work is heavy and a reader pumps (SimBus.recv in this
-        # process), the world's thread runs `defer` behind the events' instants, as a backstop for
-        # when nobody reads. Otherwise the thread and the reader take turns at the same work under
-        # one interpreter lock: the loop waits for the thread's SYNC work right when it wakes to
-        # read (12 joints, about 30 % of a period: 14-19x the lockstep RMS or RPDO timeouts, against
-        # lockstep's RMS with the work left to the reader). A light world (2 joints, 6-10 %) is done
-        # with its SYNC work before the loop wakes read_offset later, and on time the loop's reads
-        # find it done (measured: half the overruns, cycle p99 150-200 against 260-320 us). Heavy:
-        # above DEFER_ABOVE of the wall clock over the last second, light again below DEFER_BELOW;
-        # it starts deferring. Physics is unaffected (events are handled at their own instants).
-        # Only where every endpoint pumps: one that does not (a socketcand client, the pipe to
-        # another process) would get its frames late (_endpoints_changed).
+        # While the world's work is heavy (load above DEFER_ABOVE, light again below DEFER_BELOW; it
+        # starts heavy) and every endpoint pumps (SimBus.recv catches the world up from the reader's
+        # thread), the world's thread runs `defer` behind the events' instants, a backstop for when
+        # nobody reads: the thread and the reader would otherwise take turns at the same work under one
+        # interpreter lock. Physics is unaffected (events are handled at their own instants).
+        # docs/realtime.md has the measurements behind it.
         self.defer = 3.0 * self.period
         self.deferring = True
         self.load = math.nan                          # the world's work per wall-clock second
@@ -187,14 +196,18 @@ class SimRobot:
         self._readers_pump = True
         self.work_s = 0.0                             # simulator work, apart from the host's
         self.pumped_s = 0.0                           # the part of it done in readers' threads (pump)
+
+    def _power_on(self, robot: RobotConfig) -> None:
+        """The twins see the plant, power on, and the period grid starts; drives with their own crystal
+        (plant.drive_clock_ppm) get their own timers."""
+        assert robot.plant is not None
         self._sample_twins()
         for tw in self.twins:
             tw.on_period(self.t, tw.q, tw.qd)
         for tw in self.twins:
             tw.power_on(self.t)
         self._at(self.period, self._period_boundary)
-        # drives whose timers run on a crystal of their own (plant.drive_clock_ppm)
-        ppm = np.broadcast_to(np.asarray(robot.plant.drive_clock_ppm, dtype=float), (n,))
+        ppm = np.broadcast_to(np.asarray(robot.plant.drive_clock_ppm, dtype=float), (robot.n_joints,))
         for i, tw in enumerate(self.twins):
             if ppm[i] != 0.0 and hasattr(tw, "start_own_clock"):
                 self._own_timer(tw, tw.start_own_clock(float(ppm[i])), 0.5 * self.period)

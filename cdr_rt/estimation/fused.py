@@ -169,7 +169,7 @@ class MotorFusion:
     def update(self, q, dt=None, tau=None) -> tuple[np.ndarray, np.ndarray]:
         if self._qm is None:
             # tuned for the fused position, the inner estimator on the joint encoder alone can be far
-            # off its best (a Kalman filter at 150 Hz: 3x the error): refuse rather than run it so
+            # off its best (docs/accuracy.md): refuse rather than run it so
             raise RuntimeError("estimation.motor_encoder.fuse: no motor encoder reached the estimator (the estimate "
                                "stage must call observe_motor(rec.q_motor, rec.fresh) before each update; the "
                                "batched studies of cdr_rt.study.runner (margin, tune, compare) do not yet)")

@@ -67,7 +67,7 @@ class LawInputs:
     command is followed by a command on time): the rest is then negative, a step back from the
     carried estimate (exact for a constant acceleration). On a periodic SYNC the spacing passes
     the fixed lead only after skipped periods; there the carried estimate is kept (stepping back
-    measured 5-10 % worse under stalls: docs/accuracy.md).
+    is worse under stalls: docs/accuracy.md).
     """
 
     def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0,
