@@ -247,65 +247,76 @@ def figure(res: dict[str, Any], path: Path) -> None:
     names = [c["name"] for c in res["candidates"]]
     sensors = list(dict.fromkeys(r["sensor"] for r in res["rows"]))
     delays = sorted({r["delay"] for r in res["rows"]})
-    n = len(res["nominal_mbar"])
     heights = [1.0] * len(delays) + ([0.9] if res["margins"] else [])
     fig = plt.figure(figsize=(7.2, 2.6 * sum(heights) + 0.4), constrained_layout=True)
     gs = fig.add_gridspec(len(heights), 1, height_ratios=heights)
     norm = LogNorm(vmin=0.5, vmax=100.0)
-    xlab = [SENSOR_LABEL.get(s, s).replace("joint ", "").replace("motor 17 bit x10", "motor 17 bit\n(10:1 gear)")
-            for s in sensors]
     im = None
     for panel, d in enumerate(delays):
-        a = fig.add_subplot(gs[panel])
-        grid = np.full((len(names), len(sensors)), np.nan)
-        for r in res["rows"]:
-            if r["delay"] == d and r["estimator"] in names and r["sensor"] in sensors:
-                grid[names.index(r["estimator"]), sensors.index(r["sensor"])] = (
-                    math.inf if r["diverged"] else max(r["ratio"]))
-        shown = np.where(np.isfinite(grid), grid, np.nan)
-        im = a.imshow(shown, cmap="RdYlGn_r", norm=norm, aspect="auto")
-        for (i, k), v in np.ndenumerate(grid):
-            txt = "" if np.isnan(v) else ("div." if not math.isfinite(v) else f"{v:.2f}" if v < 10 else f"{v:.0f}")
-            a.text(k, i, txt, ha="center", va="center", fontsize=6.5,
-                   color="k" if not math.isfinite(v) or 0.8 < v < 30 else "w")
-            if not np.isnan(v) and not math.isfinite(v):
-                a.add_patch(plt.Rectangle((k - 0.5, i - 0.5), 1, 1, color="0.85", zorder=0))
-        a.set_xticks(range(len(sensors)), xlab)
-        a.set_yticks(range(len(names)), names)
-        a.set_xlabel("encoder (bits per joint revolution, joint side unless noted)")
-        a.set_title(f"({'ab'[panel]}) RMS error after 1 s / ideal-sensor RMS of the paper's law "
-                    f"(worse joint), sensor delay {d} period{'s' if d != 1 else ''}")
+        im = _ratio_panel(fig.add_subplot(gs[panel]), res, names, sensors, d, "ab"[panel], norm)
     if im is not None:
         cb = fig.colorbar(im, ax=fig.axes, shrink=0.6, location="right")
         cb.set_label("RMS ratio (log scale)")
     if res["margins"]:
-        a = fig.add_subplot(gs[len(delays)])
-        msens = list(dict.fromkeys(m["sensor"] for m in res["margins"] if m["delay"] == 0))
-        groups = [(j, s) for j in range(n) for s in msens]
-        width = 0.8 / max(len(groups), 1)
-        colors = ("tab:blue", "tab:cyan", "tab:red", "tab:orange")
-        for g, (j, s) in enumerate(groups):
-            vals = []
-            for name in names:
-                m = [mm for mm in res["margins"] if mm["estimator"] == name and mm["sensor"] == s
-                     and mm["delay"] == 0]
-                v = m[0]["largest_stable_mbar"][j] if m else None
-                vals.append((0.0 if v is None else v, bool(m and m[0]["grid_top"][j])))
-            xs = [i + (g - (len(groups) - 1) / 2) * width for i in range(len(names))]
-            a.bar(xs, [v for v, _ in vals], width, label=f"joint {j + 1}, {SENSOR_LABEL.get(s, s)}",
-                  color=colors[g % len(colors)])
-            for x_, (v, top) in zip(xs, vals):
-                if top:
-                    a.text(x_, v, "$\\geq$", ha="center", va="bottom", fontsize=6)
-        a.axhline(res["nominal_mbar"][0], color="k", lw=0.8, ls="--", label="nominal Mbar")
-        a.set_xticks(range(len(names)), names, rotation=30, ha="right")
-        a.set_ylabel("largest stable Mbar [kg m$^2$]")
-        a.set_title(f"({'abc'[len(delays)]}) TDE stability margin, sensor delay 0 "
-                    "($\\geq$ = stable up to the grid's top; 0 = unstable at its smallest)")
-        a.grid(True, axis="y", lw=0.3, alpha=0.5)
-        a.legend(ncol=3, frameon=False, loc="upper left")
+        _margin_panel(fig.add_subplot(gs[len(delays)]), res, names, "abc"[len(delays)])
     fig.savefig(path, dpi=200)
     plt.close(fig)
+
+
+def _ratio_panel(a, res: dict[str, Any], names: list[str], sensors: list[str], d: int, letter: str, norm):
+    """One heat map, estimator x encoder, of the worse joint's RMS ratio at sensor delay d; its image."""
+    import matplotlib.pyplot as plt  # noqa: PLC0415 - optional extra
+
+    xlab = [SENSOR_LABEL.get(s, s).replace("joint ", "").replace("motor 17 bit x10", "motor 17 bit\n(10:1 gear)")
+            for s in sensors]
+    grid = np.full((len(names), len(sensors)), np.nan)
+    for r in res["rows"]:
+        if r["delay"] == d and r["estimator"] in names and r["sensor"] in sensors:
+            grid[names.index(r["estimator"]), sensors.index(r["sensor"])] = (
+                math.inf if r["diverged"] else max(r["ratio"]))
+    shown = np.where(np.isfinite(grid), grid, np.nan)
+    im = a.imshow(shown, cmap="RdYlGn_r", norm=norm, aspect="auto")
+    for (i, k), v in np.ndenumerate(grid):
+        txt = "" if np.isnan(v) else ("div." if not math.isfinite(v) else f"{v:.2f}" if v < 10 else f"{v:.0f}")
+        a.text(k, i, txt, ha="center", va="center", fontsize=6.5,
+               color="k" if not math.isfinite(v) or 0.8 < v < 30 else "w")
+        if not np.isnan(v) and not math.isfinite(v):
+            a.add_patch(plt.Rectangle((k - 0.5, i - 0.5), 1, 1, color="0.85", zorder=0))
+    a.set_xticks(range(len(sensors)), xlab)
+    a.set_yticks(range(len(names)), names)
+    a.set_xlabel("encoder (bits per joint revolution, joint side unless noted)")
+    a.set_title(f"({letter}) RMS error after 1 s / ideal-sensor RMS of the paper's law "
+                f"(worse joint), sensor delay {d} period{'s' if d != 1 else ''}")
+    return im
+
+
+def _margin_panel(a, res: dict[str, Any], names: list[str], letter: str) -> None:
+    """Bars of the largest stable Mbar per estimator, joint and encoder, at sensor delay 0."""
+    n = len(res["nominal_mbar"])
+    msens = list(dict.fromkeys(m["sensor"] for m in res["margins"] if m["delay"] == 0))
+    groups = [(j, s) for j in range(n) for s in msens]
+    width = 0.8 / max(len(groups), 1)
+    colors = ("tab:blue", "tab:cyan", "tab:red", "tab:orange")
+    for g, (j, s) in enumerate(groups):
+        vals = []
+        for name in names:
+            m = [mm for mm in res["margins"] if mm["estimator"] == name and mm["sensor"] == s
+                 and mm["delay"] == 0]
+            v = m[0]["largest_stable_mbar"][j] if m else None
+            vals.append((0.0 if v is None else v, bool(m and m[0]["grid_top"][j])))
+        xs = [i + (g - (len(groups) - 1) / 2) * width for i in range(len(names))]
+        a.bar(xs, [v for v, _ in vals], width, label=f"joint {j + 1}, {SENSOR_LABEL.get(s, s)}",
+              color=colors[g % len(colors)])
+        for x_, (v, top) in zip(xs, vals):
+            if top:
+                a.text(x_, v, "$\\geq$", ha="center", va="bottom", fontsize=6)
+    a.axhline(res["nominal_mbar"][0], color="k", lw=0.8, ls="--", label="nominal Mbar")
+    a.set_xticks(range(len(names)), names, rotation=30, ha="right")
+    a.set_ylabel("largest stable Mbar [kg m$^2$]")
+    a.set_title(f"({letter}) TDE stability margin, sensor delay 0 "
+                "($\\geq$ = stable up to the grid's top; 0 = unstable at its smallest)")
+    a.grid(True, axis="y", lw=0.3, alpha=0.5)
+    a.legend(ncol=3, frameon=False, loc="upper left")
 
 
 def _list(text: str, known: Sequence[str], what: str) -> list[str]:

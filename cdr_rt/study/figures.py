@@ -192,56 +192,67 @@ def gains_figure(case: str, runs: Sequence[tuple[str, StudyResult]], path: str |
     ref = runs[0][1].row(0)["ref"]
     with figure(len(rows), n, 1.55 * len(rows) + 0.7) as (fig, ax):
         for j in range(n):
-            jt = f"joint {j + 1}"
             for a, row in zip(ax[:, j], rows):
-                if row == "k3":
-                    _line(a, t, series[PROPOSED]["gain"][:, j], PROPOSED)
-                    for key, label in (("k3min", r"$k_{3,\min}$"), ("k3max", r"$k_{3,\max}$")):
-                        v = _of_joint(gains.get(PROPOSED, {}).get(key), j)
-                        if v is not None:
-                            a.axhline(v, color="0.5", ls=":", lw=0.8)
-                            a.annotate(f"{label} = {v:g}", (1.0, v), xycoords=("axes fraction", "data"),
-                                       xytext=(3, 0), textcoords="offset points", ha="left", va="center",
-                                       fontsize=7, color="0.35", annotation_clip=False)
-                    hi = _of_joint(gains.get(PROPOSED, {}).get("k3max"), j)
-                    if hi is not None:
-                        a.set_ylim(0, hi * 1.12)
-                    a.set_title(f"(f) {jt}: adaptive gain {K3}, proposed (bounded)")
-                    a.set_ylabel(K3)
-                elif row == "k4":
-                    _line(a, t, series["van_pid_nftsm"]["gain"][:, j], "van_pid_nftsm")
-                    a.set_title(f"(f′) {jt}: adaptive gain {K4}, M. Van (only grows)")
-                    a.set_ylabel(K4)
-                elif row == "other":
-                    for name, r in others:
-                        _line(a, t, r.row(0)["gain"][:, j], name)
-                    a.set_title(f"{jt}: adaptive gains of the other controllers")
-                    a.set_ylabel("gain")
-                elif row == "uhat":
-                    s = series["van_pid_nftsm"]
-                    a.plot(t, s["u_hat"][:, j], color=COLORS["van_pid_nftsm"], lw=0.6)
-                    scale_after_transient(a, t, [s["u_hat"][:, j]], "rad/s²")
-                    a.set_title(f"(g) {jt}: M. Van's singular term {UHAT} (eq. 37)")
-                    a.set_ylabel(UHAT + r" [rad/s$^2$]")
-                else:
-                    s = series["van_pid_nftsm"]
-                    win = _peak_window(t, ref[:, j])
-                    a.plot(t[win], s["ed"][win, j] * DEG, color=COLORS["van_pid_nftsm"], lw=0.9)
-                    a.axhline(0, color="0.6", lw=0.5)
-                    a.set_ylabel(ED + " [deg/s]", color=COLORS["van_pid_nftsm"])
-                    b = a.twinx()
-                    b.plot(t[win], s["ed_singular"][win, j], color="tab:orange", lw=0.8)
-                    b.set_ylabel(SINGULAR, color="tab:orange")
-                    b.tick_params(axis="y", colors="tab:orange", labelsize=7.5)
-                    b.grid(False)
-                    b.spines["right"].set_visible(True)
-                    a.set_title(f"(h) {jt}: Van's {ED} and {SINGULAR}, enlarged")
+                _gain_panel(a, row, j, t, ref, series, others, gains)
         _bottom(ax)
         shown = [n for n, _ in runs if n in (PROPOSED, "van_pid_nftsm")] + [n for n, _ in others]
         handles = [_proxy(n) for n in sorted(shown, key=lambda n: n != PROPOSED)]
         fig.legend(handles, [h.get_label() for h in handles], loc="outside upper center",
                    ncol=min(len(handles), 4), frameon=False, title=f"{case}, {LABEL}")
         return save(fig, path)
+
+
+def _gain_panel(a, row: str, j: int, t: np.ndarray, ref: np.ndarray, series: dict, others: list,
+                gains: dict[str, dict]) -> None:
+    """One panel of gains_figure: `row` (k3, k4, other, uhat, zoom) of joint j."""
+    jt = f"joint {j + 1}"
+    if row == "k3":
+        _k3_panel(a, j, t, series[PROPOSED]["gain"][:, j], gains.get(PROPOSED, {}))
+    elif row == "k4":
+        _line(a, t, series["van_pid_nftsm"]["gain"][:, j], "van_pid_nftsm")
+        a.set_title(f"(f′) {jt}: adaptive gain {K4}, M. Van (only grows)")
+        a.set_ylabel(K4)
+    elif row == "other":
+        for name, r in others:
+            _line(a, t, r.row(0)["gain"][:, j], name)
+        a.set_title(f"{jt}: adaptive gains of the other controllers")
+        a.set_ylabel("gain")
+    elif row == "uhat":
+        s = series["van_pid_nftsm"]
+        a.plot(t, s["u_hat"][:, j], color=COLORS["van_pid_nftsm"], lw=0.6)
+        scale_after_transient(a, t, [s["u_hat"][:, j]], "rad/s²")
+        a.set_title(f"(g) {jt}: M. Van's singular term {UHAT} (eq. 37)")
+        a.set_ylabel(UHAT + r" [rad/s$^2$]")
+    else:
+        s = series["van_pid_nftsm"]
+        win = _peak_window(t, ref[:, j])
+        a.plot(t[win], s["ed"][win, j] * DEG, color=COLORS["van_pid_nftsm"], lw=0.9)
+        a.axhline(0, color="0.6", lw=0.5)
+        a.set_ylabel(ED + " [deg/s]", color=COLORS["van_pid_nftsm"])
+        b = a.twinx()
+        b.plot(t[win], s["ed_singular"][win, j], color="tab:orange", lw=0.8)
+        b.set_ylabel(SINGULAR, color="tab:orange")
+        b.tick_params(axis="y", colors="tab:orange", labelsize=7.5)
+        b.grid(False)
+        b.spines["right"].set_visible(True)
+        a.set_title(f"(h) {jt}: Van's {ED} and {SINGULAR}, enlarged")
+
+
+def _k3_panel(a, j: int, t: np.ndarray, gain: np.ndarray, bounds: dict) -> None:
+    """The proposed law's bounded gain k3hat with its configured bounds marked."""
+    _line(a, t, gain, PROPOSED)
+    for key, label in (("k3min", r"$k_{3,\min}$"), ("k3max", r"$k_{3,\max}$")):
+        v = _of_joint(bounds.get(key), j)
+        if v is not None:
+            a.axhline(v, color="0.5", ls=":", lw=0.8)
+            a.annotate(f"{label} = {v:g}", (1.0, v), xycoords=("axes fraction", "data"),
+                       xytext=(3, 0), textcoords="offset points", ha="left", va="center",
+                       fontsize=7, color="0.35", annotation_clip=False)
+    hi = _of_joint(bounds.get("k3max"), j)
+    if hi is not None:
+        a.set_ylim(0, hi * 1.12)
+    a.set_title(f"(f) joint {j + 1}: adaptive gain {K3}, proposed (bounded)")
+    a.set_ylabel(K3)
 
 
 def _of_joint(v: Any, j: int) -> float | None:
