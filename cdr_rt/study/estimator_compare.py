@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[2]
 RUN = ROOT / "configs" / "runs" / "study_case1.yaml"
 CONTROLLER = ROOT / "configs" / "controllers" / "pid_nftsm_robot.yaml"
 LABEL = "substitute rigid part"
-TARGET_IDEAL, TARGET_17 = 1.2, 2.0     # issue 13: x ideal-sensor RMS, same configuration
+TARGET_IDEAL, TARGET_17 = 1.2, 2.0     # x the ideal-sensor RMS, same configuration (docs/estimators.md)
 
 
 @dataclass(frozen=True)
