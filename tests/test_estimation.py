@@ -27,9 +27,12 @@ from cdr_rt.estimation import (
     FilterConfig,
     KalmanConfig,
     KalmanFilter,
+    KernelEstimator,
     LevantConfig,
     LevantDifferentiator,
     LowPass,
+    MotorEncoderConfig,
+    MotorFusion,
     compiled,
     make_estimator,
 )
@@ -508,3 +511,17 @@ def test_the_filters_step_is_the_tested_lowpass_on_the_differences():
         for k in range(1, 20):
             qd, qdd = est.update(np.array([q_prev + 0.01 + 0.2 * k * T]))
         assert qd[0] == pytest.approx(0.2, rel=1e-9) and qdd[0] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_one_registry_builds_every_method_on_the_one_base():
+    """make_estimator builds each method's one class (with or without numba), the fusion around any of them."""
+    for method, cls in (("filters", Differentiator), ("kalman", KalmanFilter), ("eso", ExtendedStateObserver),
+                        ("levant", LevantDifferentiator)):
+        est = make_estimator(EstimationConfig(method=method, max_gap_periods=4.0), T)
+        assert type(est) is cls and isinstance(est, KernelEstimator) and est.METHOD == method
+        assert est.max_gap == pytest.approx(4.0 * T) and est.torque_delay == 0
+        assert est.predict_from_sample == (method == "filters")     # only the differences carry nothing
+    fused = make_estimator(EstimationConfig(method="eso", torque_delay=2, eso=ESOConfig(torque_input=True),
+                                            motor_encoder=MotorEncoderConfig(fuse=True)), T, mbar=np.array([0.15]))
+    assert isinstance(fused, MotorFusion) and type(fused.inner) is ExtendedStateObserver
+    assert fused.max_gap == fused.inner.max_gap and fused.torque_delay == 2
