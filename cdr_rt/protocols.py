@@ -13,9 +13,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cdr_rt.service.paths import config
+
+if TYPE_CHECKING:
+    from drivers.base import Driver
 
 
 def _load(ref: str) -> Any:
@@ -35,7 +38,7 @@ class Protocol:
     fault_table_driver: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
 
     @property
-    def driver(self) -> type:
+    def driver(self) -> type[Driver]:
         return _load(self.driver_ref)
 
     @property

@@ -17,7 +17,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 import can
 
@@ -169,6 +169,15 @@ class Driver(ABC):
     # The joint's torque clamp [N m] (robot file `limits.torque`), set by `make_driver`: a drive whose
     # own limit is lower refuses the bring-up rather than clip what the safety stage believes it sends.
     torque_limit: float | None = None
+    # The protocol's name in prose ("CiA 402"), for error messages.
+    title: ClassVar[str] = ""
+    # What one step of `position_resolution` is called, for the bring-up tools' reports.
+    position_step_name: ClassVar[str] = "steps"
+    # Does the drive have an SDO server (CiA 301) that `sdo` reads and writes at bring-up?
+    sdo_server: ClassVar[bool] = False
+    # Keys of the driver's config block (`driver.<protocol>`) that every drive of this protocol on one
+    # bus must give the same value: settings of a frame they all share (the SYNC, the master's heartbeat).
+    bus_shared_options: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         self.joint = joint
@@ -182,6 +191,19 @@ class Driver(ABC):
         self.frames_rejected = 0
         self.out_of_order = 0
         self.armed = False          # the drive expects a command every cycle from now on (see keepalive)
+
+    # -- configuration (the robot file's `driver` block, checked where it is loaded)
+    @classmethod  # noqa: B027 - an optional hook
+    def check_config(cls, cfg: DriverConfig, err: Callable[[str, str], None]) -> None:
+        """Report (key under `driver`, message) through `err` for what this protocol refuses in a
+        joint's driver block (node id range, options that only make sense together)."""
+
+    @classmethod
+    def limit_issues(cls, cfg: DriverConfig, lim: Any) -> list[tuple[str, str]]:
+        """(key, message) for each joint limit (a cdr_rt.config.JointLimits) past what the protocol
+        can encode or the drive can give, through the gear: a limit past them would saturate in the
+        command encoder where the safety stage believes it has room."""
+        return []
 
     # -- dispatch
     @abstractmethod
@@ -243,14 +265,14 @@ class Driver(ABC):
     def disable_steps(self) -> list[list[can.Message]]:
         """The safe state as steps; the bus sends a SYNC after each step (where it needs one)."""
 
-    def safe_frames(self) -> list[can.Message]:
-        """Frames that put the drive in its safe state (torque off / disabled)."""
-        return [m for step in self.disable_steps() for m in step]
-
     def keepalive(self) -> list[can.Message]:
         """What the drive must keep receiving while the session waits on something else (its own
         watchdog must not expire while another drive comes up): a zero command once armed."""
         return self.command(0.0) if self.armed else []
+
+    def sdo(self, link: Link, index: int, sub: int, value: int | None = None, size: int = 4) -> int | None:
+        """An SDO read (value None) or write, answered on the link (drives with `sdo_server`)."""
+        raise BringupError(f"{self.joint}: a {self.protocol} drive has no SDO server")
 
     def state_text(self) -> str:
         """The drive's state in a few words, for bring-up errors."""
@@ -279,11 +301,29 @@ class Driver(ABC):
         self.fault = None
 
 
-def finite_or_error(value: float, what: str, msg: can.Message) -> float:
-    if not math.isfinite(value):
-        raise ProtocolError(f"{what} decodes to {value}", msg.arbitration_id, msg.data)
-    return value
-
-
 def message(arb_id: int, data: Iterable[int] | bytes = b"") -> can.Message:
     return can.Message(arbitration_id=arb_id, data=bytes(data), is_extended_id=False)
+
+
+def torque_issue(lim: Any, most: float, why: str) -> list[tuple[str, str]]:
+    """`limits.torque` past `most` [N m at the joint] (`why` says where that comes from)."""
+    if lim.torque > most * (1 + 1e-9):
+        return [("limits.torque", f"{lim.torque:g} N m is more than this joint's drive can give: {why} = "
+                                  f"{most:g} N m at the joint")]
+    return []
+
+
+def position_issues(cfg: DriverConfig, lim: Any, span_deg: float, why: str) -> list[tuple[str, str]]:
+    """Position limits outside +-`span_deg` about the joint's zero_offset, which the protocol's
+    position can encode (`why` says where the span comes from); a continuous joint cannot be."""
+    zero = math.degrees(cfg.zero_offset)
+    lo, hi = zero - span_deg, zero + span_deg
+    if lim.continuous:
+        return [("limits.continuous", f"the {cfg.protocol} position cannot encode a continuous joint: {why} "
+                                      f"is [{lo:g}, {hi:g}] deg at the joint")]
+    out = []
+    for key, value in (("position_min_deg", lim.position_min_deg), ("position_max_deg", lim.position_max_deg)):
+        if value is not None and not lo <= value <= hi:
+            out.append((f"limits.{key}", f"{value:g} deg is past what the {cfg.protocol} position can encode: "
+                                         f"{why} is [{lo:.6g}, {hi:.6g}] deg at the joint"))
+    return out

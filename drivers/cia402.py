@@ -37,7 +37,17 @@ import can
 from cdr_rt.config import DriverConfig
 
 from . import cia402_states as states
-from .base import BringupError, Driver, DriveTimeout, HostHeartbeat, Link, ProtocolError, message
+from .base import (
+    BringupError,
+    Driver,
+    DriveTimeout,
+    HostHeartbeat,
+    Link,
+    ProtocolError,
+    message,
+    position_issues,
+    torque_issue,
+)
 from .cia402_states import SW_STATES, sw_state  # noqa: F401  (re-exported: the codec's public names)
 
 # ---------------------------------------------------------------- COB-IDs and objects
@@ -57,6 +67,8 @@ SW_TARGET_REACHED, SW_HOMING_ATTAINED, SW_HOMING_ERROR = 0x0400, 0x1000, 0x2000 
 MASTER_OPERATIONAL = 0x05                 # the state byte of the master's own heartbeat
 # the encoders a drive reports: position actual (the motor's), additional position actual value 1 (the joint's)
 ENCODER_OBJECTS = {"motor_encoder": (0x6064, 0), "joint_encoder": (0x60E4, 1)}
+TORQUE_PERMILLE_MAX = 32767             # 0x6071 target torque: INTEGER16 per mille of the rated torque 0x6076
+POSITION_COUNTS = 2**31                  # 0x6064 / 0x607A: INTEGER32 position increments
 # 0x6007 abort connection option code: what the drive does on a communication error
 # (heartbeat or RPDO timeout) while it produces torque (CiA 402 6.5.1)
 COMM_ERROR_REACTIONS = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
@@ -201,8 +213,28 @@ def nmt_message(command: int, node: int) -> can.Message:
 
 class Cia402Driver(Driver):
     protocol = "cia402"
+    title = "CiA 402"
     feedback_delay = 1  # sampled at the SYNC / command that applies the torque, read next cycle
     needs_sync = True
+    position_step_name = "encoder increments"
+    sdo_server = True
+    bus_shared_options = ("sync_counter", "master_node_id")     # the one SYNC frame, the one master heartbeat
+
+    @classmethod
+    def check_config(cls, cfg: DriverConfig, err) -> None:
+        if cfg.node_id < 1:
+            err("node_id", f"CANopen node ids are 1..127, got {cfg.node_id}")
+        if cfg.cia402.heartbeat_consumer_ms and cfg.cia402.master_node_id == cfg.node_id:
+            err("cia402.master_node_id", f"the master's heartbeat id would be the drive's own ({cfg.node_id})")
+
+    @classmethod
+    def limit_issues(cls, cfg: DriverConfig, lim) -> list[tuple[str, str]]:
+        c, g = cfg.cia402, cfg.gear_ratio
+        return (torque_issue(lim, c.rated_torque * g * TORQUE_PERMILLE_MAX / 1000,
+                             f"0x6071 (INTEGER16 per mille of the rated torque {c.rated_torque:g} N m) x gear {g:g}")
+                + position_issues(cfg, lim, 360.0 * POSITION_COUNTS / (c.counts_per_rev * g),
+                                  f"0x607A/0x6064 (INTEGER32 at {c.counts_per_rev} counts per motor turn) / gear "
+                                  f"{g:g}"))
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         super().__init__(joint, cfg, period)

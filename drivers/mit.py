@@ -24,7 +24,7 @@ import can
 
 from cdr_rt.config import DriverConfig
 
-from .base import BringupError, Driver, DriveTimeout, Link, ProtocolError, message
+from .base import BringupError, Driver, DriveTimeout, Link, ProtocolError, message, position_issues, torque_issue
 
 ENTER = bytes([0xFF] * 7 + [0xFC])
 EXIT = bytes([0xFF] * 7 + [0xFD])
@@ -110,7 +110,23 @@ def unpack_reply(data: bytes, r: Ranges) -> tuple[int, float, float, float, int 
 
 class MitDriver(Driver):
     protocol = "mit"
+    title = "MIT"
     feedback_delay = 1  # sampled at the SYNC / command that applies the torque, read next cycle
+    position_step_name = "16-bit position codes"
+
+    @classmethod
+    def limit_issues(cls, cfg: DriverConfig, lim) -> list[tuple[str, str]]:
+        m, g = cfg.mit, cfg.gear_ratio
+        out = (torque_issue(lim, m.t_max * g, f"T_MAX {m.t_max:g} N m x gear {g:g}")
+               + position_issues(cfg, lim, math.degrees(m.p_max / g),
+                                 f"+-P_MAX {m.p_max:g} rad / gear {g:g} about zero_offset"))
+        vmax = math.degrees(m.v_max / g)
+        if lim.velocity_deg_s > vmax * (1 + 1e-9):
+            out.append(("limits.velocity_deg_s", f"{lim.velocity_deg_s:g} deg/s is past what the mit velocity can "
+                                                 f"encode: V_MAX {m.v_max:g} rad/s / gear {g:g} = {vmax:.6g} deg/s "
+                                                 f"at the joint (the velocity limit has a default of 720 deg/s: "
+                                                 f"state one)"))
+        return out
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         super().__init__(joint, cfg, period)

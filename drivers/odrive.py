@@ -30,7 +30,7 @@ import can
 from cdr_rt.config import DriverConfig
 from cdr_rt.config.drives import parse_version
 
-from .base import BringupError, Driver, DriveTimeout, Link, ProtocolError, message
+from .base import BringupError, Driver, DriveTimeout, Link, ProtocolError, message, torque_issue
 
 GET_VERSION, HEARTBEAT, ESTOP, GET_ERROR, RX_SDO, TX_SDO = 0x000, 0x001, 0x002, 0x003, 0x004, 0x005
 SET_AXIS_STATE, GET_ENCODER_ESTIMATES = 0x007, 0x009
@@ -166,7 +166,26 @@ def decode_version(data: bytes) -> tuple[tuple[int, int, int], tuple[int, int, i
 
 class OdriveDriver(Driver):
     protocol = "odrive"
+    title = "ODrive"
     feedback_on_drive_timer = True   # Get_Encoder_Estimates on the axis's encoder_msg_rate_ms timer
+
+    @classmethod
+    def check_config(cls, cfg: DriverConfig, err) -> None:
+        if cfg.node_id > 0x3F:
+            err("node_id", f"ODrive node ids are 0..63, got {cfg.node_id}")
+        o = cfg.odrive
+        if bool(o.watchdog_timeout_endpoint) != bool(o.enable_watchdog_endpoint):
+            err("odrive", "give both watchdog_timeout_endpoint and enable_watchdog_endpoint, or neither")
+        if o.watchdog_timeout_endpoint and not parse_version(o.firmware_version):
+            err("odrive.firmware_version", "the endpoint ids belong to one firmware version: give it as "
+                                           f"major.minor.revision (e.g. 0.6.10), got {o.firmware_version!r}")
+
+    @classmethod
+    def limit_issues(cls, cfg: DriverConfig, lim) -> list[tuple[str, str]]:
+        o, g = cfg.odrive, cfg.gear_ratio
+        return torque_issue(lim, o.current_limit * o.torque_constant * g,
+                            f"current_limit {o.current_limit:g} A x torque_constant {o.torque_constant:g} N m/A x "
+                            f"gear {g:g}")
 
     def __init__(self, joint: str, cfg: DriverConfig, period: float):
         super().__init__(joint, cfg, period)
@@ -243,9 +262,6 @@ class OdriveDriver(Driver):
 
     def clear_errors(self) -> list[can.Message]:
         return [message(arb_id(self.node_id, CLEAR_ERRORS), pad(b"", CLEAR_ERRORS))]    # Identify = 0
-
-    def estop(self) -> list[can.Message]:
-        return [message(arb_id(self.node_id, ESTOP), b"")]
 
     def request(self, cmd: int) -> list[can.Message]:
         """A request for a message the axis sends (Get_Version, ...): an empty data frame, as ODrive's

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -54,6 +55,12 @@ def _collect(bus: can.BusABC, seconds: float, sleep=None) -> list[can.Message]:
         elif sleep is not None:
             sleep()
     return out
+
+
+def asked_ids(drivers: Iterable[Driver]) -> list[int]:
+    """The node ids among a bus's drivers that `probe` must ask (`mit_ids`): an MIT motor sends
+    nothing until it is spoken to."""
+    return sorted(d.node_id for d in drivers if isinstance(d, mit.MitDriver))
 
 
 def probe(bus: can.BusABC, listen: float = 0.5, mit_ids: list[int] | None = None,

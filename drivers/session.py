@@ -103,10 +103,7 @@ class Session:
 
     def sdo(self, d: Driver, index: int, sub: int, value: int | None = None, size: int = 4) -> int | None:
         """An SDO read (value None) or write on a drive that has an SDO server (CiA 402)."""
-        sdo = getattr(d, "sdo", None)
-        if sdo is None:
-            raise BringupError(f"{d.joint}: a {d.protocol} drive has no SDO server")
-        return sdo(self.link(d), index, sub, value, size)
+        return d.sdo(self.link(d), index, sub, value, size)
 
     # ------------------------------------------------------------------ all
     def bring_up(self, drivers: Iterable[Driver]) -> None:

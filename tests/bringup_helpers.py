@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from cdr_rt.config import load_section
+from cdr_rt.protocols import PROTOCOLS
 from sim_bus.world import SimRobot
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
-SHIPPED = {"cia402": "paper_2dof", "mit": "paper_2dof_mit", "odrive": "paper_2dof_odrive"}
 _channels = itertools.count()
 
 
@@ -28,8 +28,8 @@ def robot_file(folder: Path, protocol: str = "cia402", name: str = "robot", edit
     test elsewhere left registered cannot answer for it), with text edits (old, new) applied once each.
 
     The copy keeps the shipped robots' 17-bit joint encoder; `ideal`: the paper's ideal sensor instead."""
-    ship = SHIPPED[protocol]
-    text = (CONFIGS / "robots" / f"{ship}.yaml").read_text()
+    ship = PROTOCOLS[protocol].shipped_robot
+    text = PROTOCOLS[protocol].robot_file().read_text()
     if ideal:
         text = re.sub(r"(?m)^    bits: 17 .*\n(?:^ {30}#.*\n)?", "    bits: null\n", text, count=1)
         assert "    bits: null\n" in text, ship

@@ -17,20 +17,20 @@ import can
 import canopen
 
 from cdr_rt.config import load_section
+from cdr_rt.protocols import PROTOCOLS
 from drivers import ProtocolError, host_heartbeats
 from sim_bus.firmware import TWINS
 from sim_bus.firmware.cia402 import object_dictionary
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
-ROBOTS = {"cia402": "paper_2dof", "mit": "paper_2dof_mit", "odrive": "paper_2dof_odrive"}
 _channels = itertools.count()
 
 
 @functools.cache
 def robot(protocol: str):
     """The shipped 2-DOF robot on that protocol's drives (a frozen config: safe to share)."""
-    return load_section("robot", CONFIGS / "robots" / f"{ROBOTS[protocol]}.yaml")
+    return load_section("robot", PROTOCOLS[protocol].robot_file())
 
 
 def wait_for(pred: Callable[[], bool], what: str, timeout: float = 5.0) -> None:

@@ -7,6 +7,8 @@ import os
 from pathlib import Path
 
 from cdr_rt.config import load_run, load_section
+from cdr_rt.protocols import PROTOCOLS
+from cdr_rt.protocols import protocol as protocol_bundle
 
 # `make fuzz` (HYPOTHESIS_PROFILE=fuzz) widens every property-based test by this factor and
 # draws new random examples; `make test` replays the same derandomized examples every run.
@@ -33,13 +35,13 @@ def with_controller(run, name: str):
 CONTROLLERS = ("pid_nftsm", "wang_nftsm", "van_pid_nftsm", "tde_pd", "pid")
 
 
-RUNS = {"cia402": "default", "mit": "sim_mit", "odrive": "sim_odrive"}
+RUNS = {name: p.shipped_run for name, p in PROTOCOLS.items()}      # protocol -> its shipped run's name
 
 
 def lockstep_run(protocol: str = "cia402", **overrides):
     """The default run on the given protocol's robot, on the lockstep simulator."""
 
-    return load_run(CONFIGS / "runs" / f"{RUNS[protocol]}.yaml", {"loop.clock": "lockstep", **overrides})
+    return load_run(protocol_bundle(protocol).run_file(), {"loop.clock": "lockstep", **overrides})
 
 
 def started(launched, protocol: str = "cia402", **overrides):

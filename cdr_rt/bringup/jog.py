@@ -67,8 +67,7 @@ def counts_per_degree(rig: Rig, i: int) -> tuple[float | None, str]:
     d = rig.drivers[i]
     res = d.position_resolution()
     if res > 0:
-        return math.radians(1.0) / res, {"cia402": "encoder increments", "mit": "16-bit position codes"}.get(
-            d.protocol, "steps")
+        return math.radians(1.0) / res, d.position_step_name
     return None, "float turns (no counts over CAN)"
 
 

@@ -16,7 +16,7 @@ from typing import Any
 
 from cdr_rt.bringup.rig import BringupRefused, Rig
 from drivers.base import BringupError
-from drivers.probe import Found, JointReport, probe
+from drivers.probe import Found, JointReport, asked_ids, probe
 
 
 @dataclass
@@ -55,8 +55,7 @@ def inspect(rig: Rig, listen: float = 0.3, scan: bool = True) -> Inspection:
     if scan:
         for name, io in rig.buses.items():
             mine = {(d.protocol, d.node_id) for d in io.drivers}
-            mit_ids = sorted(d.node_id for d in io.drivers if d.protocol == "mit")
-            found = probe(io.bus, listen, mit_ids)
+            found = probe(io.bus, listen, asked_ids(io.drivers))
             buses[name] = found
             strangers += [f"bus {name}: {f.protocol} node {f.node_id}" for f in found
                           if (f.protocol, f.node_id) not in mine]

@@ -111,7 +111,7 @@ def _sdo_bus(args: argparse.Namespace) -> tuple[can.BusABC, Rig | None]:
         rig = _open(args)
         node = _int(args.node, "NODE")
         for io in rig.buses.values():
-            if any(d.protocol == "cia402" and d.node_id == node for d in io.drivers):
+            if any(d.sdo_server and d.node_id == node for d in io.drivers):
                 return io.bus, rig
         rig.close()
         raise CliError(f"{args.config}: no CiA 402 joint with node id {node}")

@@ -10,11 +10,12 @@ import yaml
 
 from cdr_rt.cli.common import add_command
 from cdr_rt.config import detect_kind, load_run, load_section, run_to_plain, to_plain
+from cdr_rt.protocols import PROTOCOLS
 from cdr_rt.schema import ConfigError, Issue, load_yaml
 from cdr_rt.service.calibration import apply_calibration, describe
 from drivers import drive_timeouts
 
-PROTOCOL_BLOCKS = ("cia402", "mit", "odrive")
+PROTOCOL_BLOCKS = tuple(PROTOCOLS)       # each protocol's options block under `driver` is named after it
 
 
 def own_protocol_only(robot: dict) -> dict:

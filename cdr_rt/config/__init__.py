@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from cdr_rt.config.drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions, protocol_range_issues
+from cdr_rt.config.drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions
 from cdr_rt.config.plant import (
     ActuatorConfig,
     CableConfig,
@@ -122,7 +122,7 @@ class JointConfig:
     def check(self, err) -> None:
         """The limits must be ones the joint's protocol can encode and its drive can give: a limit
         past them would saturate in the command encoder where the safety stage believes it has room."""
-        for key, msg in protocol_range_issues(self.driver, self.limits):
+        for key, msg in self.driver.driver_class.limit_issues(self.driver, self.limits):
             err(key, msg)
 
 
@@ -153,16 +153,15 @@ class RobotConfig:
                     f"node id {j.driver.node_id} already used by joint {seen_ids[key]!r} on bus {j.bus!r}")
             seen_ids[key] = j.name
         # drives sharing a bus see the same SYNC frame and the same master heartbeat: they must agree
-        first: dict[tuple[str, str], tuple[int, Any]] = {}
+        first: dict[tuple[str, str, str], tuple[int, Any]] = {}
         for i, j in enumerate(self.joints):
-            if j.driver.protocol != "cia402":
-                continue
-            for attr in ("sync_counter", "master_node_id"):
-                value = getattr(j.driver.cia402, attr)
-                seen = first.setdefault((j.bus, attr), (i, value))
+            proto, drv = j.driver.protocol, j.driver.driver_class
+            for attr in drv.bus_shared_options:
+                value = getattr(getattr(j.driver, proto), attr)
+                seen = first.setdefault((j.bus, proto, attr), (i, value))
                 if seen[1] != value:
-                    err(f"joints[{i}].driver.cia402.{attr}",
-                        f"the CiA 402 drives on bus {j.bus!r} must agree: joints[{seen[0]}] has {seen[1]}, "
+                    err(f"joints[{i}].driver.{proto}.{attr}",
+                        f"the {drv.title} drives on bus {j.bus!r} must agree: joints[{seen[0]}] has {seen[1]}, "
                         f"this one {value}")
         if self.plant is not None:
             check_plant_for(self.plant, self.n_joints, lambda k, m: err(f"plant.{k}", m))

@@ -1,12 +1,18 @@
-"""Drive options per joint: protocol, node, units, and each protocol's own settings."""
+"""Drive options per joint: protocol, node, units, and each protocol's own settings.
+
+What a protocol refuses in these blocks (node id ranges, limits past what it can encode) is its
+driver's to say (`Driver.check_config`, `Driver.limit_issues`); this module only holds the keys."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Literal
 
+from cdr_rt.protocols import protocol
 from cdr_rt.schema import REQUIRED, in_range, nonneg, positive, spec
+
+if TYPE_CHECKING:
+    from drivers.base import Driver
 
 
 @dataclass(frozen=True)
@@ -94,69 +100,13 @@ class DriverConfig:
     mit: MitOptions = spec(MitOptions())
     odrive: OdriveOptions = spec(OdriveOptions())
 
+    @property
+    def driver_class(self) -> type[Driver]:
+        """The driver of this block's protocol (drivers/, found through cdr_rt.protocols)."""
+        return protocol(self.protocol).driver
+
     def check(self, err) -> None:
-        if self.protocol == "odrive" and self.node_id > 0x3F:
-            err("node_id", f"ODrive node ids are 0..63, got {self.node_id}")
-        if self.protocol == "cia402" and self.node_id < 1:
-            err("node_id", f"CANopen node ids are 1..127, got {self.node_id}")
-        if self.protocol == "cia402" and self.cia402.heartbeat_consumer_ms and \
-                self.cia402.master_node_id == self.node_id:
-            err("cia402.master_node_id", f"the master's heartbeat id would be the drive's own ({self.node_id})")
-        o = self.odrive
-        if self.protocol == "odrive" and bool(o.watchdog_timeout_endpoint) != bool(o.enable_watchdog_endpoint):
-            err("odrive", "give both watchdog_timeout_endpoint and enable_watchdog_endpoint, or neither")
-        if self.protocol == "odrive" and o.watchdog_timeout_endpoint and not parse_version(o.firmware_version):
-            err("odrive.firmware_version", "the endpoint ids belong to one firmware version: give it as "
-                                           f"major.minor.revision (e.g. 0.6.10), got {o.firmware_version!r}")
-
-
-CIA402_TORQUE_PERMILLE = 32767      # 0x6071 target torque: INTEGER16 per mille of the rated torque 0x6076
-CIA402_COUNTS = 2**31                 # 0x6064 / 0x607A: INTEGER32 position increments
-
-
-def protocol_range_issues(d: DriverConfig, lim: Any) -> list[tuple[str, str]]:
-    """(key, message) for each joint limit (a cdr_rt.config.JointLimits) past what the joint's
-    protocol can encode or its drive can give, through the gear: torque, position, velocity."""
-    g, zero = d.gear_ratio, math.degrees(d.zero_offset)
-    out: list[tuple[str, str]] = []
-
-    def torque(most: float, why: str) -> None:
-        if lim.torque > most * (1 + 1e-9):
-            out.append(("limits.torque", f"{lim.torque:g} N m is more than this joint's drive can give: {why} = "
-                                         f"{most:g} N m at the joint"))
-
-    def positions(span_deg: float, why: str) -> None:
-        lo, hi = zero - span_deg, zero + span_deg
-        if lim.continuous:
-            out.append(("limits.continuous", f"the {d.protocol} position cannot encode a continuous joint: {why} "
-                                             f"is [{lo:g}, {hi:g}] deg at the joint"))
-            return
-        for key, value in (("position_min_deg", lim.position_min_deg), ("position_max_deg", lim.position_max_deg)):
-            if value is not None and not lo <= value <= hi:
-                out.append((f"limits.{key}", f"{value:g} deg is past what the {d.protocol} position can encode: {why} "
-                                             f"is [{lo:.6g}, {hi:.6g}] deg at the joint"))
-
-    if d.protocol == "mit":
-        m = d.mit
-        torque(m.t_max * g, f"T_MAX {m.t_max:g} N m x gear {g:g}")
-        positions(math.degrees(m.p_max / g), f"+-P_MAX {m.p_max:g} rad / gear {g:g} about zero_offset")
-        vmax = math.degrees(m.v_max / g)
-        if lim.velocity_deg_s > vmax * (1 + 1e-9):
-            out.append(("limits.velocity_deg_s", f"{lim.velocity_deg_s:g} deg/s is past what the mit velocity can "
-                                                 f"encode: V_MAX {m.v_max:g} rad/s / gear {g:g} = {vmax:.6g} deg/s "
-                                                 f"at the joint (the velocity limit has a default of 720 deg/s: "
-                                                 f"state one)"))
-    elif d.protocol == "cia402":
-        c = d.cia402
-        torque(c.rated_torque * g * CIA402_TORQUE_PERMILLE / 1000,
-               f"0x6071 (INTEGER16 per mille of the rated torque {c.rated_torque:g} N m) x gear {g:g}")
-        positions(360.0 * CIA402_COUNTS / (c.counts_per_rev * g),
-                  f"0x607A/0x6064 (INTEGER32 at {c.counts_per_rev} counts per motor turn) / gear {g:g}")
-    elif d.protocol == "odrive":
-        o = d.odrive
-        torque(o.current_limit * o.torque_constant * g,
-               f"current_limit {o.current_limit:g} A x torque_constant {o.torque_constant:g} N m/A x gear {g:g}")
-    return out
+        self.driver_class.check_config(self, err)
 
 
 def parse_version(text: str) -> tuple[int, int, int] | None:

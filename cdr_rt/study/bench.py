@@ -31,6 +31,7 @@ from cdr_rt.config import load_run, load_section
 from cdr_rt.controllers import Measurement, Reference, make_controller
 from cdr_rt.controllers.lean import HAVE_NUMBA, lean
 from cdr_rt.estimation import Differentiator
+from cdr_rt.protocols import PROTOCOLS
 from cdr_rt.reference.trajectory import Trajectory
 from cdr_rt.rt.timing import Histogram, WallClock
 from cdr_rt.service.daemon import ControlServer, Daemon
@@ -239,22 +240,22 @@ def bench_cia402_vs_canopen(t: Table, quick: bool) -> None:
 def bench_protocol_codecs(t: Table, quick: bool) -> None:
     """Encode a command + decode a reply for 2 joints, and a full exchange over the simulated bus."""
 
-    for proto, run_name in (("cia402", "default"), ("mit", "sim_mit"), ("odrive", "sim_odrive")):
-        run = _run_cfg(run_name, **{"loop.clock": "lockstep"})
+    for proto, bundle in PROTOCOLS.items():
+        run = _run_cfg(bundle.shipped_run, **{"loop.clock": "lockstep"})
         L = launch(run)
         try:
             L.loop.start()
             io = L.loop.buses["sim0"]
             drivers = L.loop.drivers
-            # a reply frame as the drive sends it, captured from the bus
+            # a feedback frame per joint as the drive sends it, captured from the bus
             replies: list[can.Message] = []
             io.send([m for d in drivers for m in d.command(0.0)])
             io.sync()
             L.loop.clock.sleep_until(L.loop.clock.now() + L.loop.T)
             while (m := io.bus.recv(0.0)) is not None:
                 for d in drivers:
-                    if d.owns(m) and len(replies) < len(drivers) and m.arbitration_id not in \
-                            [r.arbitration_id for r in replies] and (proto != "cia402" or m.arbitration_id < 0x200):
+                    if d.owns(m) and m.arbitration_id in d.feedback_ids() and len(replies) < len(drivers) and \
+                            m.arbitration_id not in [r.arbitration_id for r in replies]:
                         replies.append(m)
 
             def codec(drivers=drivers, replies=replies):
@@ -312,7 +313,8 @@ def bench_cycle(t: Table, quick: bool) -> None:
     safety, encode, send), apart from the simulated drives' firmware work, which on hardware runs
     in the drives (on the simulated bus it runs inside send)."""
     n = 2000 if quick else 10000
-    for proto, run_name in (("cia402", "default"), ("mit", "sim_mit"), ("odrive", "sim_odrive")):
+    for proto, bundle in PROTOCOLS.items():
+        run_name = bundle.shipped_run
         run = _run_cfg(run_name, **{"loop.clock": "lockstep", "case.duration": 1e6})
         host, speed = _host_cycle(run, n)
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median", np.median(host) * 1e6, "us",

@@ -63,8 +63,7 @@ def loop_delays(run: RunConfig) -> tuple[int, int]:
 
     drivers = [make_driver(j, run.loop.period) for j in run.robot.joints]
     delay = max((d.feedback_delay for d in drivers), default=0)
-    periodic = run.loop.sync == "periodic" and any(getattr(d, "needs_sync", False) or d.protocol == "cia402"
-                                                   for d in drivers)
+    periodic = run.loop.sync == "periodic" and any(d.needs_sync for d in drivers)
     return (0, delay) if periodic else (delay, 0)
 
 
