@@ -89,7 +89,7 @@ def test_tune_is_no_worse_than_the_paper_and_loads(tmp_path, capsys):
     with cf.ThreadPoolExecutor(max_workers=1) as ex:      # same pure function, no process start-up
         base = short(3.0)
         tuned, history = S.tune(base, ex, log=lambda s: None)
-    S.write_controller(out, tuned.controller)
+    S.write_tuned(out, tuned.controller)
     assert main(["check", str(out)]) == 0                  # `cdr-rt check` accepts it
     cfg = load_section("controller", out, 2)                # `cdr-rt swap` loads it the same way
     assert cfg.purpose == (tuned.controller.purpose or "study")   # the catalog says what it is for

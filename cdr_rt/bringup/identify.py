@@ -44,7 +44,7 @@ import yaml
 from cdr_rt.bringup import model
 from cdr_rt.bringup.fit import JointFit, fit_joint
 from cdr_rt.bringup.rig import HOLD_CASE, BringupRefused, PoseReference, Rig, model_plant
-from cdr_rt.config import ControllerConfig, RunConfig, load_run, load_section, run_to_plain, to_plain
+from cdr_rt.config import RunConfig, load_run, load_section, run_to_plain, to_plain, write_controller
 from cdr_rt.service import paths
 from cdr_rt.study.margin import WARN_FRACTION, MarginReport, margin
 
@@ -224,18 +224,6 @@ def corrected_plant(run: RunConfig, found: Sequence[JointIdentification], notes:
     return dataclasses.replace(run, robot=dataclasses.replace(run.robot, plant=new))
 
 
-def write_controller(path: Path, cfg: ControllerConfig, mbar: Sequence[float], header: str) -> Path:
-    gains = to_plain(cfg.gains)
-    gains["mbar"] = [float(f"{m:.4g}") for m in mbar]
-    plain = {"purpose": "robot", "type": cfg.type, "gains": gains, "estimation": to_plain(cfg.estimation),
-             "bumpless_time": cfg.bumpless_time}
-    text = "".join(f"# {line}\n" for line in header.splitlines()) + yaml.safe_dump(plain, sort_keys=False,
-                                                                                 default_flow_style=None)
-    path.write_text(text)
-    load_section("controller", path, len(mbar))          # what is written must load
-    return path
-
-
 def write_model(path: Path, run: RunConfig, mbar: Sequence[float], header: str) -> Path:
     """The identified model as a self-contained run file (robot, controller with `mbar`, case, lockstep loop)."""
     plain = run_to_plain(run)
@@ -299,7 +287,11 @@ def identify(rig: Rig, amplitude: float | Sequence[float] | None = None, duratio
             *(f"Mbar {m.joint} = {r:.4g}: {100 * RECOMMEND:.0f} % of the largest stable {m.mbar_max:.4g} on the "
               f"identified model (case {case_cfg.name}, {margin_duration:g} s)"
               for m, r in zip(rep.joints, result.recommended, strict=True))])
-        result.controller_file = write_controller(out, rig.run.controller, result.recommended, header)
+        c = rig.run.controller
+        result.controller_file = write_controller(
+            out, c, header, len(result.recommended), purpose="robot",
+            gains={**to_plain(c.gains), "mbar": [float(f"{m:.4g}") for m in result.recommended]},
+            bumpless_time=c.bumpless_time)
     if model_out is not None:
         note = (f"the robot file's model with the inertia and damping `cdr-rt identify` found on robot "
                 f"{run.robot.name}\n(motor inertia and damping per joint; the rest as in the robot file), its "
@@ -308,5 +300,4 @@ def identify(rig: Rig, amplitude: float | Sequence[float] | None = None, duratio
     return result
 
 
-__all__ = ["Identification", "JointIdentification", "chirp", "corrected_plant", "default_band", "excite", "identify",
-           "write_controller"]
+__all__ = ["Identification", "JointIdentification", "chirp", "corrected_plant", "default_band", "excite", "identify"]

@@ -218,7 +218,8 @@ def _common(p: argparse.ArgumentParser, config: bool = True) -> None:
                    help="also write the report as JSON to FILE ('-': JSON on stdout instead of the text)")
 
 
-def register(sub) -> None:
+def _register_inspect(sub) -> None:
+    """`inspect` and `clear-errors`: read the drives, reset their errors."""
     p = add_command(sub, "inspect", inspect_cmd, "the probe, deeper: who answers, and one page per joint",
                     "What answers on each bus of the robot, then per joint: identity, firmware, state, errors, "
                     "encoder resolution and rated torque as read back against the robot file. Nothing is enabled. "
@@ -233,6 +234,9 @@ def register(sub) -> None:
     _common(p)
     p.add_argument("--joint", action="append", default=[], metavar="NAME", help="only this joint (repeat for several)")
 
+
+def _register_sdo(sub) -> None:
+    """`sdo`: any object of a CiA 402 drive."""
     p = add_command(sub, "sdo", sdo_cmd, "read or write any object of a CiA 402 drive",
                     "An SDO read or write through python canopen's client where it is installed (expedited and "
                     "segmented), else the project's own (expedited); the output says which ran. "
@@ -256,6 +260,9 @@ def register(sub) -> None:
     p.add_argument("--lockstep", action="store_true", help="with --config on a simulated robot: simulated time")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the result as JSON ('-': stdout)")
 
+
+def _register_zero_jog(sub) -> None:
+    """`zero` and `jog`: the joint's zero, direction and gear ratio."""
     p = add_command(sub, "zero", zero_cmd, "set each joint's zero at the pose the robot is held at",
                     "Hold the robot at a known pose (default: all joints at 0 deg), then either set each drive's own "
                     "zero there (--method drive: MIT set zero, CiA 402 homing on the current position, ODrive "
@@ -281,6 +288,9 @@ def register(sub) -> None:
     p.add_argument("--tolerance", type=positive(float), default=0.25,
                    help="report a gear ratio further than this fraction from the configured")
 
+
+def _register_identify(sub) -> None:
+    """`identify`: the joints' inertia and damping, and the Mbar they allow."""
     p = add_command(sub, "identify", identify_cmd, "excite each joint, fit inertia and damping, recommend Mbar",
                     "A low-amplitude chirp of torque on each joint around its held pose (aborted by the safety "
                     "stage), a least-squares fit of effective inertia and viscous damping, the TDE stability margin "
@@ -303,3 +313,8 @@ def register(sub) -> None:
                    help="write the controller with the recommended Mbar")
     p.add_argument("--model-out", default=None, metavar="RUN.yaml",
                    help="write the identified model as a run file (for `cdr-rt margin`, `cdr-rt tune`)")
+
+
+def register(sub) -> None:
+    for add in (_register_inspect, _register_sdo, _register_zero_jog, _register_identify):
+        add(sub)

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+import yaml
+
 from cdr_rt.config.drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions
 from cdr_rt.config.plant import (
     ActuatorConfig,
@@ -59,6 +61,7 @@ __all__ = [
     "MotorConfig", "OdriveOptions", "OverrideError", "PlantConfig", "RobotConfig", "RunConfig", "SafetyConfig",
     "SensorConfig", "TimingConfig", "apply_overrides",
     "build_controller", "detect_kind", "load_run", "load_run_data", "load_section", "run_to_plain", "to_plain",
+    "write_controller",
 ]
 
 # ------------------------------------------------------------------ robot
@@ -478,13 +481,42 @@ def load_run_data(data: dict[str, Any], overrides: dict[str, Any] | None = None,
     return run
 
 
+# a run file's sections, in the order they are built: the robot first, as it fixes the number of
+# joints the other files' vectors are checked against
+RUN_SECTIONS = ("robot", "controller", "case", "loop", "safety", "daemon", "faults", "setpoints", "live",
+                "supervision")
+
+
+def _resolve_section(data: dict, lines, path: Path, key: str, issues: list[Issue]) -> tuple[Any, Any, str, str]:
+    """(data, lines, file, prefix) of a run file's section given inline or as a path (relative to
+    the run file); data is _FAIL, its issues in `issues`, where the file does not load."""
+    v = data.get(key)
+    if isinstance(v, str):
+        sub = (path.parent / v).resolve()
+        try:
+            d, ln = load_yaml(sub)
+        except ConfigError as exc:
+            issues.extend(exc.issues)
+            return _FAIL, None, str(sub), ""
+        return d, ln, _rel(sub), ""
+    sub_lines = {k[1:]: ln for k, ln in lines.items() if k and k[0] == key}
+    return v, sub_lines, str(path), key
+
+
+def _build_section(key: str, d: Any, ctx: Ctx) -> Any:
+    if key == "controller":
+        return build_controller(d, ctx)
+    if key == "faults":
+        return convert(tuple[FaultConfig, ...], d if d != {} else [], ctx)
+    return build(SECTIONS[key], d, ctx)
+
+
 def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     issues: list[Issue] = []
     top = Ctx(str(path), lines)
     if not isinstance(data, dict):
         raise ConfigError([Issue(str(path), "", 1, "expected a mapping with robot, controller and case")])
-    allowed = ("robot", "controller", "case", "loop", "safety", "daemon", "faults", "setpoints", "live",
-               "supervision")
+    allowed = RUN_SECTIONS
     for k in data:
         if k not in allowed:
             top.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
@@ -494,20 +526,6 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     # is relative to the run file, as in the file itself
     data = {**data, **{k: v for k, v in (overrides or {}).items() if k in allowed}}
 
-    def resolve(key: str) -> tuple[Any, Any, str, str]:
-        """(data, lines, file, prefix) for a section given inline or as a path."""
-        v = data.get(key)
-        if isinstance(v, str):
-            sub = (path.parent / v).resolve()
-            try:
-                d, ln = load_yaml(sub)
-            except ConfigError as exc:
-                issues.extend(exc.issues)
-                return _FAIL, None, str(sub), ""
-            return d, ln, _rel(sub), ""
-        sub_lines = {k[1:]: ln for k, ln in lines.items() if k and k[0] == key}
-        return v, sub_lines, str(path), key
-
     for k in overrides or {}:
         if k.split(".")[0] not in allowed:
             issues.append(Issue("<override>", k, None, f"unknown section {k.split('.')[0]!r}; use one of "
@@ -515,7 +533,6 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     sections: dict[str, Any] = {}
     sources: dict[str, str] = {}
     where: dict[str, Ctx] = {}           # each section's context: later checks across sections name their line
-    # robot first: it fixes the number of joints that the other files' vectors are checked against
     n = None
     for key in allowed:
         if key in ("robot", "controller") and key not in data:
@@ -524,7 +541,8 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
         if key == "case" and key not in data:       # no motion named: hold where the robot stands
             d, ln, file, prefix = dict(NO_CASE), {}, str(path), key
         else:
-            d, ln, file, prefix = resolve(key) if key in data else ({}, {}, str(path), key)
+            d, ln, file, prefix = (_resolve_section(data, lines, path, key, issues) if key in data
+                                   else ({}, {}, str(path), key))
         if d is _FAIL:
             continue
         if overrides:
@@ -539,12 +557,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
             n = _n_joints_of(d)
         ctx = Ctx(file, ln or {}, (), prefix, n)
         where[key] = Ctx(file, ln or {}, (), "", n)
-        if key == "controller":
-            val = build_controller(d, ctx)
-        elif key == "faults":
-            val = convert(tuple[FaultConfig, ...], d if d != {} else [], ctx)
-        else:
-            val = build(SECTIONS[key], d, ctx)
+        val = _build_section(key, d, ctx)
         issues.extend(ctx.issues)
         if val is not _FAIL:
             if key == "robot":
@@ -627,6 +640,20 @@ def run_to_plain(run: RunConfig) -> dict[str, Any]:
             "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
             "daemon": to_plain(run.daemon), "faults": to_plain(run.faults), "setpoints": to_plain(run.setpoints),
             "live": to_plain(run.live), "supervision": to_plain(run.supervision)}
+
+
+def write_controller(path: Path, cfg: ControllerConfig, header: str, n_joints: int | None = None,
+                     **keys: Any) -> Path:
+    """A controller file of `cfg` (purpose, type, gains, estimation; `keys` replace or add top-level
+    keys) under `header` as comment lines; with `n_joints`, loaded back: what is written must load."""
+    plain: dict[str, Any] = {"purpose": cfg.purpose, "type": cfg.type, "gains": to_plain(cfg.gains),
+                             "estimation": to_plain(cfg.estimation)}
+    plain.update(keys)
+    path.write_text("".join(f"# {line}\n" for line in header.splitlines())
+                    + yaml.safe_dump(plain, sort_keys=False, default_flow_style=None))
+    if n_joints is not None:
+        load_section("controller", path, n_joints)
+    return path
 
 
 def to_plain(obj: Any) -> Any:

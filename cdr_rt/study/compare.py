@@ -76,15 +76,6 @@ def plan_case(case_path: str | Path, controllers: Sequence[str] = PAPER_CONTROLL
     return out
 
 
-def run_case(case_path: str | Path, controllers: Sequence[str] = PAPER_CONTROLLERS,
-             robot_path: str | Path | None = None, controllers_dir: str | Path | None = None,
-             variant_controllers: Sequence[str] | None = ("pid_nftsm",),
-             record: bool = True) -> list[tuple[str, str, StudyResult]]:
-    """Run each controller (and, for a case with variants, the proposed one per variant)."""
-    return [(n, v, simulate(r, record=record))
-            for n, v, r in plan_case(case_path, controllers, robot_path, controllers_dir, variant_controllers)]
-
-
 def table(case_name: str, results: list[tuple[str, str, StudyResult]]) -> str:
     def j(v: Any, fmt: str = ".4f") -> str:
         if v is None:

@@ -146,6 +146,52 @@ def _unstable(metrics: dict, bound_deg: float) -> bool:
     return bool(metrics["diverged"]) or max(metrics["max_deg_after_1s"]) > bound_deg
 
 
+def _bracket(mbar0: np.ndarray, vals: list[tuple[int, float]], res: list[dict], bound_deg: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's (largest stable, smallest unstable) Mbar on the grid `vals` (joint, value) run as
+    `res`, around the configured `mbar0`: the upper limit is the one sought (too little Mbar tracks
+    poorly, too much oscillates); hi is nan where no grid point above is unstable."""
+    n = len(mbar0)
+    lo = np.zeros(n)
+    hi = np.full(n, np.nan)
+    for j in range(n):
+        mine = sorted((v, _unstable(m, bound_deg)) for (jj, v), m in zip(vals, res) if jj == j)
+        stable_at_cfg = not next(bad for v, bad in mine if v == mbar0[j])
+        if stable_at_cfg:
+            above = [v for v, bad in mine if v > mbar0[j] and bad]
+            hi[j] = min(above) if above else np.nan
+            lo[j] = max(v for v, bad in mine if not bad and v >= mbar0[j] and (np.isnan(hi[j]) or v < hi[j]))
+        else:
+            hi[j] = mbar0[j]
+            below = [v for v, bad in mine if v < mbar0[j] and not bad]
+            lo[j] = max(below) if below else 0.0
+            if below:
+                hi[j] = min(v for v, bad in mine if bad and v > lo[j])
+    return lo, hi
+
+
+def _extra_delay(pipe: Pipeline, bound_deg: float, out: list[JointMargin]) -> int:
+    """Set each joint's `delay_max`: the periods of feedback delay the law does not know of (late
+    frames, a slower bus; the TDE keeps pairing across the known delay only) that the configured Mbar
+    still tracks with, on every joint at once. Returns the runs it took."""
+    base = pipe.run
+    assert base.robot.plant is not None      # study_equivalent refused a robot without one
+    known = base.robot.plant.sensor.delay_periods
+    runs = 0
+    for d in range(1, 9):
+        m = pipe.simulate(with_overrides(base, {"robot.plant.sensor.delay_periods": known + d}), record=False,
+                          torque_lag=known + pipe.command_delay).metrics[0]
+        runs += 1
+        if _unstable(m, bound_deg):
+            break
+        for jm in out:
+            jm.delay_max = d
+    for jm in out:
+        if jm.delay_max is None:
+            jm.delay_max = 0
+    return runs
+
+
 def margin(run: RunConfig, duration: float = 8.0, iterations: int = 5, grid: int = 8, cap: float = 8.0,
            delays: bool = True, bound_deg: float | None = None) -> MarginReport:
     """Largest stable Mbar per joint (bisection over batched lockstep runs of the pipeline)."""
@@ -175,27 +221,10 @@ def margin(run: RunConfig, duration: float = 8.0, iterations: int = 5, grid: int
         runs += 1
         return pipe.simulate(cfgs, record=False).metrics
 
-    # bracket, all joints in one batch: a geometric grid from 0.1x to `cap`x the configured value.
-    # The limit sought is the upper one (too little Mbar tracks poorly, too much oscillates): from
-    # the configured value up to the first grid point that does not track.
+    # bracket, all joints in one batch: a geometric grid from 0.1x to `cap`x the configured value
     factors = np.geomspace(0.1, cap, grid)
     vals = [(j, float(mbar0[j] * f)) for j in range(n) for f in np.append(factors, 1.0)]
-    res = rows_for(vals)
-    lo = np.zeros(n)
-    hi = np.full(n, np.nan)
-    for j in range(n):
-        mine = sorted((v, _unstable(m, bound_deg)) for (jj, v), m in zip(vals, res) if jj == j)
-        stable_at_cfg = not next(bad for v, bad in mine if v == mbar0[j])
-        if stable_at_cfg:
-            above = [v for v, bad in mine if v > mbar0[j] and bad]
-            hi[j] = min(above) if above else np.nan
-            lo[j] = max(v for v, bad in mine if not bad and v >= mbar0[j] and (np.isnan(hi[j]) or v < hi[j]))
-        else:
-            hi[j] = mbar0[j]
-            below = [v for v, bad in mine if v < mbar0[j] and not bad]
-            lo[j] = max(below) if below else 0.0
-            if below:
-                hi[j] = min(v for v, bad in mine if bad and v > lo[j])
+    lo, hi = _bracket(mbar0, vals, rows_for(vals), bound_deg)
     # bisect each joint's bracket, all joints in one batch per step
     for _ in range(iterations):
         todo = [j for j in range(n) if not np.isnan(hi[j]) and lo[j] > 0]
@@ -214,21 +243,7 @@ def margin(run: RunConfig, duration: float = 8.0, iterations: int = 5, grid: int
         notes.append(f"no instability found up to {cap:g}x the configured Mbar for "
                      f"{', '.join(names[j] for j in range(n) if np.isnan(hi[j]))}")
     if delays:
-        assert base.robot.plant is not None      # study_equivalent refused a robot without one
-        known = base.robot.plant.sensor.delay_periods
-        for d in range(1, 9):
-            # a delay the law does not know of (late frames, a slower bus): the TDE keeps pairing
-            # across the known one only
-            m = pipe.simulate(with_overrides(base, {"robot.plant.sensor.delay_periods": known + d}), record=False,
-                              torque_lag=known + pipe.command_delay).metrics[0]
-            runs += 1
-            if _unstable(m, bound_deg):
-                break
-            for jm in out:
-                jm.delay_max = d
-        for jm in out:
-            if jm.delay_max is None:
-                jm.delay_max = 0
+        runs += _extra_delay(pipe, bound_deg, out)
         notes.append("extra delay: periods of feedback delay the law does not know of, on every joint at once, "
                      "at the configured Mbar")
     return MarginReport(run.controller.type, out, criterion, runs, notes, bound_deg)

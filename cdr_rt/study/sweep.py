@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
-import yaml
 
 from cdr_rt.config import PlantConfig, RunConfig, load_run_data, load_section, run_to_plain, to_plain
+from cdr_rt.config import write_controller as write_controller_file
 from cdr_rt.schema import ConfigError
 from cdr_rt.study.figures import LABEL, figure, save
 from cdr_rt.study.progress import progress
@@ -361,8 +361,10 @@ def tune(base: RunConfig, executor, log: Callable[[str], None] = print, rounds: 
     return tuned, history
 
 
-def write_controller(path: Path, cfg) -> None:
-    data = {"purpose": cfg.purpose or "study", "type": cfg.type, "gains": to_plain(cfg.gains),
-            "estimation": to_plain(cfg.estimation)}
-    path.write_text("# written by cdr-rt tune (paper section 3.4, on the simulator)\n"
-                    + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+def write_tuned(path: Path, cfg) -> None:
+    """The controller `tune` found, as a controller file (a study one unless it says otherwise)."""
+    write_controller_file(path, cfg, "written by cdr-rt tune (paper section 3.4, on the simulator)",
+                     purpose=cfg.purpose or "study")
+
+
+write_controller = write_tuned      # the name cli/study.py calls until it calls write_tuned
