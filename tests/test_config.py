@@ -1,13 +1,17 @@
 """Configuration: shipped configs load; bad ones give errors naming file, key and line."""
 
+import dataclasses
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import pytest
+import yaml
 
 from cdr_rt.cli import main
-from cdr_rt.config import load_run, load_section
+from cdr_rt.config import DriverConfig, load_run, load_section
+from cdr_rt.protocols import PROTOCOLS
 from cdr_rt.schema import ConfigError
 from cdr_rt.service.launch import StartupError, launch
 from cdr_rt.study.runner import simulate
@@ -246,3 +250,45 @@ def test_a_hardware_robot_with_any_number_of_joints_needs_no_plant(tmp_path):
         launch(cfg)
     with pytest.raises(ValueError, match="has no plant section"):
         simulate(cfg)
+
+
+# each protocol's own rules, asked of its driver class (drivers/), keep their keys and words
+DRIVER_RULES = [
+    ("odrive", {0: {"node_id": 64}}, "joints[0].driver.node_id", "ODrive node ids are 0..63, got 64"),
+    ("cia402", {0: {"node_id": 0}}, "joints[0].driver.node_id", "CANopen node ids are 1..127, got 0"),
+    ("cia402", {0: {"cia402": {"heartbeat_consumer_ms": 300, "master_node_id": 1}}},
+     "joints[0].driver.cia402.master_node_id", "the master's heartbeat id would be the drive's own (1)"),
+    ("odrive", {0: {"odrive": {"watchdog_timeout_endpoint": 0x1A1, "firmware_version": "0.6.10"}}},
+     "joints[0].driver.odrive",
+     "give both watchdog_timeout_endpoint and enable_watchdog_endpoint, or neither"),
+    ("odrive", {0: {"odrive": {"watchdog_timeout_endpoint": 0x1A1, "enable_watchdog_endpoint": 0x1A2}}},
+     "joints[0].driver.odrive.firmware_version", "the endpoint ids belong to one firmware version: give it as "
+                                                 "major.minor.revision (e.g. 0.6.10), got ''"),
+    ("cia402", {1: {"cia402": {"sync_counter": 5}}}, "joints[1].driver.cia402.sync_counter",
+     "the CiA 402 drives on bus 'sim0' must agree: joints[0] has 0, this one 5"),
+]
+
+
+@pytest.mark.parametrize("protocol,edits,key,message", DRIVER_RULES,
+                         ids=["odrive-node", "cia402-node", "cia402-master-id", "odrive-endpoints",
+                              "odrive-firmware", "cia402-bus-agree"])
+def test_a_protocols_rules_name_key_and_say_why(tmp_path, protocol, edits, key, message):
+    robot = yaml.safe_load(PROTOCOLS[protocol].robot_file().read_text())
+    for i, changes in edits.items():
+        drv = robot["joints"][i]["driver"]
+        for k, v in changes.items():
+            drv[k] = {**drv.get(k, {}), **v} if isinstance(v, dict) else v
+    p = tmp_path / "r.yaml"
+    p.write_text(yaml.safe_dump(robot, sort_keys=False))
+    with pytest.raises(ConfigError) as exc:
+        load_section("robot", p)
+    assert [(i.path, i.message) for i in exc.value.issues] == [(key, message)]
+    assert exc.value.issues[0].file == str(p) and exc.value.issues[0].line is not None
+
+
+def test_the_registry_and_the_config_name_the_same_protocols():
+    names = set(typing.get_args(typing.get_type_hints(DriverConfig)["protocol"]))
+    assert names == set(PROTOCOLS)
+    for name, p in PROTOCOLS.items():
+        assert p.driver.protocol == name and p.run_file().exists() and p.robot_file().exists()
+        assert name in {f.name for f in dataclasses.fields(DriverConfig)}   # its options block is named after it

@@ -13,10 +13,8 @@ resolution, the torque clamp of the safety stage, and the loop's sample-to-torqu
 sensor delay. `tests/test_margin.py` shows the mapping matches the CAN loop in lockstep:
 an Mbar the tool calls stable runs there, and one it calls unstable faults there.
 
-Why 50 % is the warning threshold: under this machine's measured wall-clock timing, emulated in
-lockstep (sim_bus.timing's `stress` profile: 2 % of wakes 1-3 ms late, 0.05 % stalls of 5-50 ms,
-0.15-0.4 ms of compute), the shipped elbow at 86 % of its limit lost stability in 2 of 3 60-second runs, at 43 %
-in none (docs/realtime.md).
+The warning threshold (WARN_FRACTION, 50 %) leaves room for the wall-clock timing a general-purpose
+kernel adds to the lockstep pipeline; the runs behind it are in docs/realtime.md.
 """
 
 from __future__ import annotations
