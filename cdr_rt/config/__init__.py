@@ -257,10 +257,8 @@ class TimingConfig:
     """Lockstep timing emulation (sim_bus.timing): what the wall clock does to the loop, in simulated time.
 
     `kind: random` draws late wakes, stalls and compute times; the keys left out (null) take the
-    `profile`'s values: `measured` is this VM's real-time acceptance runs (docs/realtime.md: wake
-    p99 0.2-0.4 ms, 0.03-0.4 % of wakes past 0.75 ms, a stall past 5 ms every few minutes, the
-    longest 10 ms on an idle machine), `stress` the harder timing the emulation shipped with
-    (2 % of wakes 1-3 ms late, a 5-50 ms stall every 2 s), for stress tests.
+    `profile`'s values (PROFILES): `measured` stands for the real-time acceptance runs, `stress` for
+    a harder timing, for stress tests; docs/realtime.md gives the runs behind both.
     """
 
     kind: Literal["none", "random", "trace", "histogram"] = spec(
