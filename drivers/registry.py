@@ -1,13 +1,15 @@
-"""The protocol registry: `driver.protocol` in the robot file -> the driver class."""
+"""`driver.protocol` in the robot file -> the driver class, as cdr_rt.protocols registers it (once)."""
 
 from __future__ import annotations
 
-from .base import Driver
-from .cia402 import Cia402Driver
-from .mit import MitDriver
-from .odrive import OdriveDriver
+from collections.abc import Mapping
+from types import MappingProxyType
 
-DRIVERS: dict[str, type[Driver]] = {d.protocol: d for d in (Cia402Driver, MitDriver, OdriveDriver)}
+from cdr_rt.protocols import PROTOCOLS
+
+from .base import Driver
+
+DRIVERS: Mapping[str, type[Driver]] = MappingProxyType({name: p.driver for name, p in PROTOCOLS.items()})
 
 
 def make_driver(joint, period: float) -> Driver:
