@@ -320,3 +320,11 @@ def test_a_hold_does_not_trust_a_torque_driven_observer_on_an_unchecked_drive():
     assert hold_estimation(no_input) is no_input                       # the run's own, where it assumes no torque
     filters = load_section("controller", CONFIGS / "controllers" / "pid_nftsm_robot_filters.yaml", 2)
     assert hold_estimation(to_plain(filters.estimation)) == to_plain(filters.estimation)
+
+
+def test_sdo_by_robot_file_needs_a_joint_with_an_sdo_server(tmp_path, capsys):
+    """`cdr-rt sdo --config` finds the node among the joints whose drive has an SDO server (CiA 402)."""
+    path = robot_file(tmp_path, "mit")
+    with true_robot(path):
+        code = main(["sdo", "read", "1", "0x6041", "--config", str(path), "--lockstep"])
+    assert code != 0 and f"{path}: no CiA 402 joint with node id 1" in capsys.readouterr().err

@@ -15,13 +15,15 @@ import pytest
 from cdr_rt.config import BusConfig, load_run, load_section
 from cdr_rt.service.launch import launch
 from drivers import cia402 as C
-from drivers.probe import probe
+from drivers import make_driver
+from drivers.probe import asked_ids, probe
 from drivers.session import BringupError
 from sim_bus.attach import BusAttachment
 from sim_bus.firmware.cia402 import object_dictionary
 from sim_bus.world import SimRobot
 
 from drives_helpers import CONFIGS, ROOT, cycles
+from drives_helpers import robot as shipped_robot
 
 PROTOCOLS = ("cia402", "mit", "odrive")
 
@@ -285,3 +287,9 @@ def test_bringup_accepts_a_clamp_at_the_drives_max_torque(launched):
         tw.od[(0x6072, 0)][0] = 2000                   # exactly the 200 N m clamp at the joint
     L.loop.start()
     assert all(d.armed for d in L.loop.drivers)
+
+
+def test_probe_asks_only_the_drives_that_send_nothing_unasked():
+    """`inspect` scans a bus by listening; an MIT motor answers only when spoken to, so only its ids are asked."""
+    for protocol, ids in (("cia402", []), ("mit", [1, 2]), ("odrive", [])):
+        assert asked_ids(make_driver(j, 0.001) for j in shipped_robot(protocol).joints) == ids, protocol
