@@ -44,7 +44,7 @@ import yaml
 from cdr_rt.bringup import model
 from cdr_rt.bringup.fit import JointFit, fit_joint
 from cdr_rt.bringup.rig import HOLD_CASE, BringupRefused, PoseReference, Rig, model_plant
-from cdr_rt.config import RunConfig, load_run, load_section, run_to_plain, to_plain, write_controller
+from cdr_rt.config import ControllerConfig, RunConfig, load_run, load_section, run_to_plain, to_plain, write_controller
 from cdr_rt.service import paths
 from cdr_rt.study.margin import WARN_FRACTION, MarginReport, margin
 
@@ -237,6 +237,24 @@ def write_model(path: Path, run: RunConfig, mbar: Sequence[float], header: str) 
     return path
 
 
+def _write_recommended(path: Path, controller: ControllerConfig, run: RunConfig, result: Identification,
+                       margin_duration: float) -> Path:
+    """`controller` with the recommended Mbar as a robot controller file, its header saying where the
+    Mbar comes from (the fits, the margin on the identified model `run`)."""
+    assert result.margin is not None and result.recommended is not None
+    header = "\n".join([
+        f"{run.controller.type} with the Mbar `cdr-rt identify` recommends for robot {run.robot.name}:",
+        *(f"{j.joint}: J = {j.fit.inertia:.4g} kg m^2, B = {j.fit.damping:.4g} N m s/rad identified "
+          f"({j.band_hz[0]:.3g}-{j.band_hz[1]:.3g} Hz chirp at {', '.join(f'{p:.1f}' for p in j.pose_deg)} deg)"
+          for j in result.joints if j.fit is not None),
+        *(f"Mbar {m.joint} = {r:.4g}: {100 * RECOMMEND:.0f} % of the largest stable {m.mbar_max:.4g} on the "
+          f"identified model (case {run.case.name}, {margin_duration:g} s)"
+          for m, r in zip(result.margin.joints, result.recommended, strict=True))])
+    mbar = [float(f"{m:.4g}") for m in result.recommended]
+    return write_controller(path, controller, header, len(mbar), purpose="robot",
+                            gains={**to_plain(controller.gains), "mbar": mbar}, bumpless_time=controller.bumpless_time)
+
+
 def identify(rig: Rig, amplitude: float | Sequence[float] | None = None, duration: float = 2.0,
              band: tuple[float, float] | None = None, hold: str = "pid", max_deviation_deg: float = 10.0,
              joints: Sequence[str] | None = None, case: str | Path | None = None, margin_duration: float = 4.0,
@@ -279,19 +297,7 @@ def identify(rig: Rig, amplitude: float | Sequence[float] | None = None, duratio
         return result
     result.recommended = [RECOMMEND * m.mbar_max for m in rep.joints]
     if out is not None:
-        header = "\n".join([
-            f"{run.controller.type} with the Mbar `cdr-rt identify` recommends for robot {run.robot.name}:",
-            *(f"{j.joint}: J = {j.fit.inertia:.4g} kg m^2, B = {j.fit.damping:.4g} N m s/rad identified "
-              f"({j.band_hz[0]:.3g}-{j.band_hz[1]:.3g} Hz chirp at {', '.join(f'{p:.1f}' for p in j.pose_deg)} deg)"
-              for j in found if j.fit is not None),
-            *(f"Mbar {m.joint} = {r:.4g}: {100 * RECOMMEND:.0f} % of the largest stable {m.mbar_max:.4g} on the "
-              f"identified model (case {case_cfg.name}, {margin_duration:g} s)"
-              for m, r in zip(rep.joints, result.recommended, strict=True))])
-        c = rig.run.controller
-        result.controller_file = write_controller(
-            out, c, header, len(result.recommended), purpose="robot",
-            gains={**to_plain(c.gains), "mbar": [float(f"{m:.4g}") for m in result.recommended]},
-            bumpless_time=c.bumpless_time)
+        result.controller_file = _write_recommended(out, rig.run.controller, run, result, margin_duration)
     if model_out is not None:
         note = (f"the robot file's model with the inertia and damping `cdr-rt identify` found on robot "
                 f"{run.robot.name}\n(motor inertia and damping per joint; the rest as in the robot file), its "
