@@ -16,7 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from cdr_rt.config.drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions, protocol_range_issues
+import yaml
+
+from cdr_rt.config.drives import Cia402Options, DriverConfig, MitOptions, OdriveOptions
 from cdr_rt.config.plant import (
     ActuatorConfig,
     CableConfig,
@@ -59,6 +61,7 @@ __all__ = [
     "MotorConfig", "OdriveOptions", "OverrideError", "PlantConfig", "RobotConfig", "RunConfig", "SafetyConfig",
     "SensorConfig", "TimingConfig", "apply_overrides",
     "build_controller", "detect_kind", "load_run", "load_run_data", "load_section", "run_to_plain", "to_plain",
+    "write_controller",
 ]
 
 # ------------------------------------------------------------------ robot
@@ -122,7 +125,7 @@ class JointConfig:
     def check(self, err) -> None:
         """The limits must be ones the joint's protocol can encode and its drive can give: a limit
         past them would saturate in the command encoder where the safety stage believes it has room."""
-        for key, msg in protocol_range_issues(self.driver, self.limits):
+        for key, msg in self.driver.driver_class.limit_issues(self.driver, self.limits):
             err(key, msg)
 
 
@@ -153,16 +156,15 @@ class RobotConfig:
                     f"node id {j.driver.node_id} already used by joint {seen_ids[key]!r} on bus {j.bus!r}")
             seen_ids[key] = j.name
         # drives sharing a bus see the same SYNC frame and the same master heartbeat: they must agree
-        first: dict[tuple[str, str], tuple[int, Any]] = {}
+        first: dict[tuple[str, str, str], tuple[int, Any]] = {}
         for i, j in enumerate(self.joints):
-            if j.driver.protocol != "cia402":
-                continue
-            for attr in ("sync_counter", "master_node_id"):
-                value = getattr(j.driver.cia402, attr)
-                seen = first.setdefault((j.bus, attr), (i, value))
+            proto, drv = j.driver.protocol, j.driver.driver_class
+            for attr in drv.bus_shared_options:
+                value = getattr(getattr(j.driver, proto), attr)
+                seen = first.setdefault((j.bus, proto, attr), (i, value))
                 if seen[1] != value:
-                    err(f"joints[{i}].driver.cia402.{attr}",
-                        f"the CiA 402 drives on bus {j.bus!r} must agree: joints[{seen[0]}] has {seen[1]}, "
+                    err(f"joints[{i}].driver.{proto}.{attr}",
+                        f"the {drv.title} drives on bus {j.bus!r} must agree: joints[{seen[0]}] has {seen[1]}, "
                         f"this one {value}")
         if self.plant is not None:
             check_plant_for(self.plant, self.n_joints, lambda k, m: err(f"plant.{k}", m))
@@ -255,10 +257,8 @@ class TimingConfig:
     """Lockstep timing emulation (sim_bus.timing): what the wall clock does to the loop, in simulated time.
 
     `kind: random` draws late wakes, stalls and compute times; the keys left out (null) take the
-    `profile`'s values: `measured` is this VM's real-time acceptance runs (docs/realtime.md: wake
-    p99 0.2-0.4 ms, 0.03-0.4 % of wakes past 0.75 ms, a stall past 5 ms every few minutes, the
-    longest 10 ms on an idle machine), `stress` the harder timing the emulation shipped with
-    (2 % of wakes 1-3 ms late, a 5-50 ms stall every 2 s), for stress tests.
+    `profile`'s values (PROFILES): `measured` stands for the real-time acceptance runs, `stress` for
+    a harder timing, for stress tests; docs/realtime.md gives the runs behind both.
     """
 
     kind: Literal["none", "random", "trace", "histogram"] = spec(
@@ -479,13 +479,42 @@ def load_run_data(data: dict[str, Any], overrides: dict[str, Any] | None = None,
     return run
 
 
+# a run file's sections, in the order they are built: the robot first, as it fixes the number of
+# joints the other files' vectors are checked against
+RUN_SECTIONS = ("robot", "controller", "case", "loop", "safety", "daemon", "faults", "setpoints", "live",
+                "supervision")
+
+
+def _resolve_section(data: dict, lines, path: Path, key: str, issues: list[Issue]) -> tuple[Any, Any, str, str]:
+    """(data, lines, file, prefix) of a run file's section given inline or as a path (relative to
+    the run file); data is _FAIL, its issues in `issues`, where the file does not load."""
+    v = data.get(key)
+    if isinstance(v, str):
+        sub = (path.parent / v).resolve()
+        try:
+            d, ln = load_yaml(sub)
+        except ConfigError as exc:
+            issues.extend(exc.issues)
+            return _FAIL, None, str(sub), ""
+        return d, ln, _rel(sub), ""
+    sub_lines = {k[1:]: ln for k, ln in lines.items() if k and k[0] == key}
+    return v, sub_lines, str(path), key
+
+
+def _build_section(key: str, d: Any, ctx: Ctx) -> Any:
+    if key == "controller":
+        return build_controller(d, ctx)
+    if key == "faults":
+        return convert(tuple[FaultConfig, ...], d if d != {} else [], ctx)
+    return build(SECTIONS[key], d, ctx)
+
+
 def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     issues: list[Issue] = []
     top = Ctx(str(path), lines)
     if not isinstance(data, dict):
         raise ConfigError([Issue(str(path), "", 1, "expected a mapping with robot, controller and case")])
-    allowed = ("robot", "controller", "case", "loop", "safety", "daemon", "faults", "setpoints", "live",
-               "supervision")
+    allowed = RUN_SECTIONS
     for k in data:
         if k not in allowed:
             top.child(k).error(f"unknown key{_hint(str(k), list(allowed))}")
@@ -495,20 +524,6 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     # is relative to the run file, as in the file itself
     data = {**data, **{k: v for k, v in (overrides or {}).items() if k in allowed}}
 
-    def resolve(key: str) -> tuple[Any, Any, str, str]:
-        """(data, lines, file, prefix) for a section given inline or as a path."""
-        v = data.get(key)
-        if isinstance(v, str):
-            sub = (path.parent / v).resolve()
-            try:
-                d, ln = load_yaml(sub)
-            except ConfigError as exc:
-                issues.extend(exc.issues)
-                return _FAIL, None, str(sub), ""
-            return d, ln, _rel(sub), ""
-        sub_lines = {k[1:]: ln for k, ln in lines.items() if k and k[0] == key}
-        return v, sub_lines, str(path), key
-
     for k in overrides or {}:
         if k.split(".")[0] not in allowed:
             issues.append(Issue("<override>", k, None, f"unknown section {k.split('.')[0]!r}; use one of "
@@ -516,7 +531,6 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
     sections: dict[str, Any] = {}
     sources: dict[str, str] = {}
     where: dict[str, Ctx] = {}           # each section's context: later checks across sections name their line
-    # robot first: it fixes the number of joints that the other files' vectors are checked against
     n = None
     for key in allowed:
         if key in ("robot", "controller") and key not in data:
@@ -525,7 +539,8 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
         if key == "case" and key not in data:       # no motion named: hold where the robot stands
             d, ln, file, prefix = dict(NO_CASE), {}, str(path), key
         else:
-            d, ln, file, prefix = resolve(key) if key in data else ({}, {}, str(path), key)
+            d, ln, file, prefix = (_resolve_section(data, lines, path, key, issues) if key in data
+                                   else ({}, {}, str(path), key))
         if d is _FAIL:
             continue
         if overrides:
@@ -540,12 +555,7 @@ def _load_run_tree(data: Any, lines, path: Path, overrides) -> RunConfig:
             n = _n_joints_of(d)
         ctx = Ctx(file, ln or {}, (), prefix, n)
         where[key] = Ctx(file, ln or {}, (), "", n)
-        if key == "controller":
-            val = build_controller(d, ctx)
-        elif key == "faults":
-            val = convert(tuple[FaultConfig, ...], d if d != {} else [], ctx)
-        else:
-            val = build(SECTIONS[key], d, ctx)
+        val = _build_section(key, d, ctx)
         issues.extend(ctx.issues)
         if val is not _FAIL:
             if key == "robot":
@@ -628,6 +638,20 @@ def run_to_plain(run: RunConfig) -> dict[str, Any]:
             "case": to_plain(run.case), "loop": to_plain(run.loop), "safety": to_plain(run.safety),
             "daemon": to_plain(run.daemon), "faults": to_plain(run.faults), "setpoints": to_plain(run.setpoints),
             "live": to_plain(run.live), "supervision": to_plain(run.supervision)}
+
+
+def write_controller(path: Path, cfg: ControllerConfig, header: str, n_joints: int | None = None,
+                     **keys: Any) -> Path:
+    """A controller file of `cfg` (purpose, type, gains, estimation; `keys` replace or add top-level
+    keys) under `header` as comment lines; with `n_joints`, loaded back: what is written must load."""
+    plain: dict[str, Any] = {"purpose": cfg.purpose, "type": cfg.type, "gains": to_plain(cfg.gains),
+                             "estimation": to_plain(cfg.estimation)}
+    plain.update(keys)
+    path.write_text("".join(f"# {line}\n" for line in header.splitlines())
+                    + yaml.safe_dump(plain, sort_keys=False, default_flow_style=None))
+    if n_joints is not None:
+        load_section("controller", path, n_joints)
+    return path
 
 
 def to_plain(obj: Any) -> Any:
