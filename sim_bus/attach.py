@@ -11,6 +11,8 @@ import can
 class BusAttachment:
     """An endpoint on a SimRobot channel that bridges to an external python-can bus."""
 
+    pumps = False      # its reads do not catch the world up (sim_bus.world.SimRobot.defer)
+
     def __init__(self, robot, channel: str, bus: can.BusABC):
         self.robot = robot
         self.channel = channel

@@ -74,6 +74,8 @@ class _Outbox:
 class _PipeEndpoint:
     """In the child: an endpoint on one channel whose frames go to the parent."""
 
+    pumps = False      # its reads do not catch the world up (sim_bus.world.SimRobot.defer)
+
     def __init__(self, outbox: _Outbox, ch_index: int):
         self.outbox, self.ch = outbox, ch_index
         self.receive_own_messages = False

@@ -51,6 +51,8 @@ def parse_send(text: str) -> can.Message:
 
 
 class _Client:
+    pumps = False      # its reads do not catch the world up (sim_bus.world.SimRobot.defer)
+
     def __init__(self, server: SocketcandServer, conn: socket.socket, addr):
         self.server = server
         self.conn = conn

@@ -570,7 +570,7 @@ class SimRobot:
     def _endpoints_changed(self) -> None:
         # defer only where every endpoint pumps when it reads (SimBus): a socketcand client or a
         # pipe to another process does not, and gets its frames from the thread, on time
-        self._readers_pump = all(getattr(ep, "pumps", False) for eps in self.endpoints.values() for ep in eps)
+        self._readers_pump = all(ep.pumps for eps in self.endpoints.values() for ep in eps)
 
     def stop(self) -> None:
         self._stop.set()

@@ -284,6 +284,7 @@ class _Collector:
     """An endpoint of the simulated bus that keeps what it is sent."""
 
     receive_own_messages = False
+    pumps = False
 
     def __init__(self):
         self.frames: list[can.Message] = []

@@ -154,7 +154,8 @@ def test_the_worlds_thread_defers_to_a_reader_that_pumps():
     assert sim.pumped_s > 0.0
     assert sim.defer < sim._thread_wait(sim.now() + 0.05) <= 0.05 + sim.defer
     ch = next(iter(sim.channels.values()))
-    other = type("SocketcandLikeClient", (), {"receive_own_messages": False, "_push": lambda self, m: None})()
+    other = type("SocketcandLikeClient", (), {"receive_own_messages": False, "pumps": False,
+                                              "_push": lambda self, m: None})()
     sim.attach(ch, other)                                               # an endpoint that does not pump
     assert 0.0 < sim._thread_wait(sim.now() + 0.05) <= 0.05
     sim.detach(ch, other)

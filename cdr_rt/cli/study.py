@@ -149,7 +149,7 @@ def tune(args: argparse.Namespace) -> int:
         tuned, history = S.tune(base, executor, log=write, desc="tune")
     finally:
         _close(executor, client)
-    S.write_controller(out, tuned.controller)
+    S.write_tuned(out, tuned.controller)
     print(f"before: {history[0][2]:.5f} deg, after: {history[-1][2]:.5f} deg (RMS after 1 s, mean of joints, "
           f"{base.case.name}, substitute rigid part); wrote {out}")
     return 0

@@ -9,12 +9,12 @@ fusion ahead of any of them (`fused`) and the feedback-delay predictor (`predict
 from cdr_rt.estimation.base import HAVE_NUMBA, KernelEstimator, compiled
 from cdr_rt.estimation.config import METHODS, EstimationConfig, FilterConfig
 from cdr_rt.estimation.eso import ESOConfig, ExtendedStateObserver
-from cdr_rt.estimation.filters import Differentiator, FilterKernel, LowPass
+from cdr_rt.estimation.filters import Differentiator, LowPass
 from cdr_rt.estimation.fused import MotorEncoderConfig, MotorFusion
 from cdr_rt.estimation.kalman import KalmanConfig, KalmanFilter
 from cdr_rt.estimation.levant import LevantConfig, LevantDifferentiator
 from cdr_rt.estimation.registry import make_estimator
 
 __all__ = ["HAVE_NUMBA", "METHODS", "Differentiator", "ESOConfig", "EstimationConfig", "ExtendedStateObserver",
-           "FilterConfig", "FilterKernel", "KalmanConfig", "KalmanFilter", "KernelEstimator", "LevantConfig",
+           "FilterConfig", "KalmanConfig", "KalmanFilter", "KernelEstimator", "LevantConfig",
            "LevantDifferentiator", "LowPass", "MotorEncoderConfig", "MotorFusion", "compiled", "make_estimator"]

@@ -174,4 +174,3 @@ class Differentiator(KernelEstimator):
         return None if self._z is None else self._z[0].reshape(self._shape).copy()
 
 
-FilterKernel = Differentiator     # the name before the numpy form was dropped

@@ -367,4 +367,3 @@ def write_tuned(path: Path, cfg) -> None:
                      purpose=cfg.purpose or "study")
 
 
-write_controller = write_tuned      # the name cli/study.py calls until it calls write_tuned
