@@ -1,20 +1,25 @@
 """The controller interface: construct from validated gains, reset bumplessly, update.
 
-Pure math on arrays shaped (..., n_joints): a leading batch axis in the gains or the
-measurements runs many parameter sets at once through the same code. No I/O, no
-clock: the control period is a constructor argument.
+Pure math on arrays shaped (..., n_joints): a leading batch axis in the gains or the measurements
+runs many parameter sets at once. No I/O, no clock: the control period is a constructor argument.
+
+Each law is written once, as a kernel over rows (controllers.kernel): the class declares the law
+(its Gains, the layouts P, S, O of its parameter, state and output columns, what it exposes),
+builds the row arrays at reset, starts bumplessly and calls the kernel in `update`. Its state lives
+in the kernel's arrays: the state attributes (k3hat, the integrals) are views of their columns.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import Any, ClassVar
 
 import numpy as np
 
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, fill_inputs, first_out_of_bounds
 from cdr_rt.controllers.tde import TimeDelayEstimator
 from cdr_rt.estimation import EstimationConfig
 
@@ -42,30 +47,6 @@ class Reference:
         self.q, self.dq, self.ddq = q, dq, ddq
 
 
-def sig(x: np.ndarray, a: np.ndarray | float) -> np.ndarray:
-    """sig(x)^a = |x|^a sgn(x) (the paper's notation)."""
-    return np.abs(x) ** a * np.sign(x)
-
-
-def limit_direction(tau_cmd: np.ndarray, tau_applied: np.ndarray, band: np.ndarray | float) -> np.ndarray:
-    """+1 / -1 where the last period's command exceeded the torque that was applied (a limit of the
-    safety stage or the actuator bound it) by more than `band`, in the excess's direction; else 0.
-
-    The anti-windup signal of back-calculation (Astrom & Hagglund, Advanced PID Control, ISA 2006,
-    sec. 3.5): the difference between the law's output and the actuator's, here from the applied
-    torque the loop hands back (Measurement.tau_last), so the law needs to know no limit.
-    """
-    x = tau_cmd - tau_applied
-    return np.where(np.abs(x) > band, np.sign(x), 0.0)
-
-
-def integrate(state: np.ndarray, inc: np.ndarray, direction: np.ndarray | float) -> np.ndarray:
-    """Conditional integration (Astrom & Hagglund 2006, sec. 3.5; Astrom & Rundqwist, "Integrator
-    windup and how to avoid it", ACC 1989): state + inc, except where the output was limited and the
-    increment (whose torque has the increment's sign) would push it further into the limit."""
-    return np.where(inc * direction > 0, state, state + inc)
-
-
 def params_as_arrays(gains: Any) -> dict[str, np.ndarray]:
     """A gains dataclass (per-joint tuples) -> dict of float arrays, for the math."""
     out = {}
@@ -78,8 +59,19 @@ def params_as_arrays(gains: Any) -> dict[str, np.ndarray]:
     return out
 
 
+def _state_view(col: int) -> property:
+    def get(self: Controller) -> np.ndarray:
+        return self._st[:, col].reshape(self._shape)
+
+    def put(self: Controller, value: Any) -> None:
+        self._st[:, col].reshape(self._shape)[...] = value
+
+    return property(get, put, doc="a column of the kernel's state (a view)")
+
+
 class Controller:
-    """Base class. Subclasses set `name`, `Gains`, `_state_names` and implement `_init`, `_update`."""
+    """Base class. A law sets `name`, `Gains`, its `kernel` and the layouts P, S, O (parameters,
+    state, outputs: kernel.layout, each starting with the shared TDE columns / the torque)."""
 
     name: ClassVar[str] = "base"
     label: ClassVar[str] = ""                  # readable name for tables and legends
@@ -92,10 +84,16 @@ class Controller:
     tde_estimate: ClassVar[str | None] = None       # its TDE estimate Nhat (eq 18), if it uses TDE
     # The adaptive gains with the gain names of their configured bounds (the safety stage's watchdog).
     gain_bounds: ClassVar[dict[str, tuple[str | None, str | None]]] = {}
-    _state_names: ClassVar[tuple[str, ...]] = ()
     # keeps its last output in the state `tau_cmd`, to see from the applied torque whether a limit
-    # bound it (the anti-windup of its integrals and adaptive gain: limit_direction)
+    # bound it (the anti-windup of its integrals and adaptive gain: kernel.limit_direction)
     tracks_command: ClassVar[bool] = False
+    # the law: step(p, st, inp, out, T) over rows, and its column layouts
+    kernel: ClassVar[Callable[..., None]]
+    P: ClassVar[Any]
+    S: ClassVar[Any]
+    O: ClassVar[Any]
+    _state_names: ClassVar[tuple[str, ...]] = ()     # S after the shared TDE columns
+    internal_names: ClassVar[tuple[str, ...]] = ()   # O after the torque
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -103,6 +101,13 @@ class Controller:
             cls.tde_estimate = "nhat"
         if not cls.label:
             cls.label = cls.name
+        if "S" in cls.__dict__:
+            assert cls.S._fields[:len(TDE_STATE)] == TDE_STATE and cls.P._fields[:len(TDE_PARAMS)] == TDE_PARAMS
+            assert cls.O._fields[0] == "tau"
+            cls._state_names = cls.S._fields[len(TDE_STATE):]
+            cls.internal_names = cls.O._fields[1:]
+            for name in cls._state_names:
+                setattr(cls, name, _state_view(getattr(cls.S, name)))
 
     def __init__(self, params: Mapping[str, Any], period: float,
                  estimation: EstimationConfig | None = None, bumpless_time: float = 0.05, torque_lag: int = 0):
@@ -115,8 +120,7 @@ class Controller:
                     if self.uses_tde else None)
         # Decaying torque offset for bumpless starts of controllers without an integral state.
         self._offset_decay = math.exp(-self.period / bumpless_time) if bumpless_time > 0 else 0.0
-        self._offset: np.ndarray | float = 0.0
-        self._internals: dict[str, np.ndarray] = {}
+        self._shape: tuple[int, ...] = ()
         self._ready = False
 
     # ------------------------------------------------------------- interface
@@ -133,80 +137,117 @@ class Controller:
         tau0 = np.zeros_like(np.asarray(meas.q, dtype=float)) if cold else np.asarray(tau0, dtype=float)
         shape = np.broadcast_shapes(np.shape(meas.q), np.shape(tau0), *(np.shape(v) for v in self.p.values()
                                                                       if isinstance(v, np.ndarray)))
-        self._offset = 0.0
+        self._alloc(shape)
         self._init(shape)
         if self.tracks_command:
-            self.tau_cmd = np.array(np.broadcast_to(tau0, shape), dtype=float)
+            self.tau_cmd = tau0
         if self.tde is not None:
-            self.tde.reset(np.broadcast_to(tau0, shape), np.broadcast_to(meas.qdd, shape))
+            self.tde.reset_rows(self._st, len(self.S), np.broadcast_to(tau0, shape), np.broadcast_to(meas.qdd, shape))
         self._ready = True
         if cold:
             return
-        snapshot = self._snapshot()
+        st, out = self._st.copy(), self._out.copy()
         trial = Measurement(meas.q, meas.qd, meas.qdd, np.broadcast_to(tau0, shape), meas.hold)
         tau_dry = self.update(trial, ref)
-        self._restore(snapshot)
+        self._st[...], self._out[...] = st, out
         self._absorb(np.broadcast_to(tau0, shape) - tau_dry)
 
     def update(self, meas: Measurement, ref: Reference) -> np.ndarray:
         """One control period: returns the torque to apply over the next period."""
         if not self._ready:
             raise RuntimeError(f"{self.name}: update() before reset()")
-        tau = self._update(meas, ref)
-        if not isinstance(self._offset, float) or self._offset != 0.0:
-            tau = tau + self._offset
-            self._offset = self._offset * self._offset_decay
-        if self.tracks_command:
-            self.tau_cmd = np.array(tau, dtype=float)
-        return tau
+        inp = self._inp
+        if self._flat:
+            hold = meas.hold
+            if type(hold) is bool:
+                hold = self._holds[hold]
+            held = fill_inputs(inp, meas.q, meas.qd, meas.qdd, meas.tau_last, hold, ref.q, ref.dq, ref.ddq)
+        else:
+            v = self._in_views
+            for col, x in ((IN.q, meas.q), (IN.qd, meas.qd), (IN.qdd, meas.qdd), (IN.tau, meas.tau_last),
+                           (IN.hold, meas.hold), (IN.rq, ref.q), (IN.rdq, ref.dq), (IN.rddq, ref.ddq)):
+                np.copyto(v[col], x)
+            held = bool(np.any(meas.hold))
+        if held and self.tde is not None:
+            self.tde.held += 1
+        type(self).kernel(self._p, self._st, inp, self._out, self.period)
+        return self._out[:, 0].reshape(self._shape).copy()
 
     @property
     def internals(self) -> Mapping[str, np.ndarray]:
         """Read-only view of the last update's internals (s, sPID, k3hat, Nhat, ...)."""
-        return MappingProxyType(self._internals)
+        return self._internals
 
     def internals_finite(self) -> bool:
-        """Is every internal finite? (NaN and inf survive a sum: one test for all.)"""
-        total = 0.0
-        for v in self._internals.values():
-            total += float(np.sum(v))
-        return math.isfinite(total)
+        """Is every internal (and the torque) finite? Columns of one array: one sum tests them all."""
+        return math.isfinite(float(self._out.sum()))
 
     def gains_out_of_bounds(self) -> list[str]:
         """Names of adaptive gains outside their configured bounds (the safety stage faults on these)."""
-        bad = []
-        for name, (lo, hi) in self.gain_bounds.items():
-            g = getattr(self, name)
-            tol = 1e-9
-            if lo is not None and (g < self.p[lo] - tol).any():
-                bad.append(name)
-            elif hi is not None and (g > self.p[hi] + tol).any():
-                bad.append(name)
-        return bad
+        cols, lo, hi = self._bounds
+        if first_out_of_bounds(self._st, cols, lo, hi) < 0:
+            return []
+        st = self._st
+        return [name for g, name in enumerate(self.gain_bounds)
+                if ((st[:, cols[g]] < lo[g]) | (st[:, cols[g]] > hi[g])).any()]
+
+    # the kernel's arrays, for the safety stage's compiled guards
+    @property
+    def kernel_out(self) -> np.ndarray:
+        """The kernel's output rows: torque, then the internals (rows, len(O))."""
+        return self._out
+
+    @property
+    def kernel_state(self) -> np.ndarray:
+        return self._st
+
+    @property
+    def gain_guard(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(state columns of the adaptive gains, lower bounds, upper bounds (gains, rows))."""
+        return self._bounds
+
+    # ------------------------------------------------------------- the row arrays
+    def param(self, name: str) -> Any:
+        """The value of parameter column `name` (a law maps a configuration choice to a number here)."""
+        return self.p[name]
+
+    def _alloc(self, shape: tuple[int, ...]) -> None:
+        rows = math.prod(shape)
+        tde = self.tde
+        dt, dq = (0, 0) if tde is None else (tde.dt, tde.dq)
+        P, S = self.P, self.S
+
+        def rows_of(v: Any) -> np.ndarray:
+            return np.broadcast_to(np.asarray(v, dtype=float), shape).reshape(-1)
+
+        p = np.zeros((rows, len(P)))
+        if tde is not None:
+            tde.write_params(p, rows_of)
+        p[:, TP.dt], p[:, TP.dq], p[:, TP.decay] = dt, dq, self._offset_decay
+        for name in P._fields[len(TDE_PARAMS):]:
+            p[:, getattr(P, name)] = rows_of(self.param(name))
+        self._p = np.ascontiguousarray(p)
+        self._st = np.zeros((rows, len(S) + dt + dq))
+        self._inp = np.zeros((rows, len(IN)))
+        self._out = np.zeros((rows, len(self.O)))
+        self._shape = tuple(shape)
+        self._flat = len(shape) == 1
+        self._holds = (np.zeros(rows, dtype=np.bool_), np.ones(rows, dtype=np.bool_))   # hold=False / True
+        self._in_views = [self._inp[:, c].reshape(shape) for c in range(len(IN))]
+        self._internals = MappingProxyType({name: self._out[:, 1 + i].reshape(shape)
+                                            for i, name in enumerate(self.internal_names)})
+        # the adaptive gains' columns and bounds, with a tolerance of 1e-9
+        lo, hi = np.full((len(self.gain_bounds), rows), -np.inf), np.full((len(self.gain_bounds), rows), np.inf)
+        for g, (pl, ph) in enumerate(self.gain_bounds.values()):
+            if pl is not None:
+                lo[g] = rows_of(self.param(pl)) - 1e-9
+            if ph is not None:
+                hi[g] = rows_of(self.param(ph)) + 1e-9
+        self._bounds = (np.array([getattr(S, name) for name in self.gain_bounds], dtype=np.int64), lo, hi)
 
     # ------------------------------------------------------------- for subclasses
     def _init(self, shape: tuple[int, ...]) -> None:
-        for n in self._state_names:
-            setattr(self, n, np.zeros(shape))
-
-    def _update(self, meas: Measurement, ref: Reference) -> np.ndarray:  # pragma: no cover
-        raise NotImplementedError
+        """The law's state at a (re)start: zero, unless a law starts a gain elsewhere."""
 
     def _absorb(self, dtau: np.ndarray) -> None:
-        self._offset = np.array(dtau, dtype=float)
-
-    def _snapshot(self) -> dict:
-        st: dict[str, Any] = {n: np.array(getattr(self, n), copy=True) for n in self._state_names}
-        st["_offset"] = np.array(self._offset, copy=True) if isinstance(self._offset, np.ndarray) else self._offset
-        st["_internals"] = dict(self._internals)
-        if self.tde is not None:
-            st["_tde"] = self.tde.state()
-        return st
-
-    def _restore(self, st: dict) -> None:
-        for n in self._state_names:
-            setattr(self, n, st[n])
-        self._offset = st["_offset"]
-        self._internals = st["_internals"]
-        if self.tde is not None:
-            self.tde.restore(st["_tde"])
+        self._st[:, TS.offset] = np.asarray(dtau, dtype=float).reshape(-1)

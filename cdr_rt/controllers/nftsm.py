@@ -1,8 +1,11 @@
-"""The nonsingular fast terminal sliding surface w(e), wd(e) of eqs (6)-(9), shared."""
+"""The nonsingular fast terminal sliding surface of eqs (6)-(9): lam1, lam2 of eq (8) from the
+gains (once, at construction), and the surface itself on arrays (the kernels' kernel.surface)."""
 
 from __future__ import annotations
 
 import numpy as np
+
+from cdr_rt.controllers import kernel
 
 
 def lambdas(rho1: np.ndarray, rho2: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -19,22 +22,10 @@ def lambdas(rho1: np.ndarray, rho2: np.ndarray, delta: np.ndarray) -> tuple[np.n
     return lam1, lam2
 
 
-def surface(e: np.ndarray, ed: np.ndarray, eta1, eta2, rho1, rho2, delta, lam1, lam2):
-    """w(e) of eq (7) and wd of eq (9); returns (w, wd, sbar).
+_surface = np.vectorize(kernel.surface, otypes=[float, float, float])
 
-    Near branch (sbar != 0 and |e| < Delta): w = lam1 e + lam2 sig(e)^rho2, a smooth
-    polynomial that avoids the singular |e|^(rho1-1) of the far branch near e = 0.
-    Far branch: w = sig(e)^rho1, wd = rho1 |e|^(rho1-1) ed (0 where e = 0).
-    Written with few numpy calls: a 2-joint update is dominated by per-call overhead.
-    """
-    ae = np.abs(e)
-    nz = ae > 0
-    ae_safe = ae + ~nz                          # 1 where e = 0, so no 0**negative
-    pow1 = ae_safe ** rho1
-    sig1 = pow1 * np.sign(e)                    # sig(e)^rho1, 0 at e = 0
-    sbar = ed + eta1 * e + eta2 * sig1
-    near = (ae < delta) & (sbar != 0)
-    pow2 = ae ** (rho2 - 1.0)                   # 0 at e = 0 for rho2 > 1 (lam2 = 0 when rho2 = 1)
-    w = np.where(near, e * (lam1 + lam2 * pow2), sig1)
-    wd = np.where(near, lam1 + lam2 * rho2 * pow2, rho1 * pow1 / ae_safe * nz) * ed
-    return w, wd, sbar
+
+def surface(e, ed, eta1, eta2, rho1, rho2, delta, lam1, lam2):
+    """w(e) of eq (7), wd of eq (9) and sbar, elementwise: kernel.surface on arrays (for tests
+    and figures; the laws call kernel.surface per row)."""
+    return _surface(e, ed, eta1, eta2, rho1, rho2, delta, lam1, lam2)

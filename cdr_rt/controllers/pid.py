@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.controllers.base import Controller, Measurement, Reference
+from cdr_rt.controllers.base import Controller
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, layout, njit, offset
 from cdr_rt.schema import Vec, nonneg, positive, spec
 
 
@@ -18,6 +19,29 @@ class PidGains:
     tau_limit: Vec = spec(40.0, positive(), doc="output saturation used for anti-windup [N m]")
 
 
+# no TDE: its shared columns stay unused but for the bumpless offset
+P = layout("PidParams", *TDE_PARAMS, "kp", "ki", "kd", "tau_limit")
+S = layout("PidState", *TDE_STATE, "integral")
+O = layout("PidOut", "tau", "e", "ed", "integral")
+
+
+@njit(cache=True)
+def step(p, st, inp, out, T):
+    for j in range(inp.shape[0]):
+        lim = p[j, P.tau_limit]
+        e = inp[j, IN.rq] - inp[j, IN.q]
+        ed = inp[j, IN.rdq] - inp[j, IN.qd]
+        pd = p[j, P.kp] * e + p[j, P.kd] * ed
+        trial = st[j, S.integral] + T * e
+        raw = pd + p[j, P.ki] * trial
+        # conditional integration (clamping anti-windup): I frozen when saturated the same way
+        if not ((raw > lim and e > 0.0) or (raw < -lim and e < 0.0)):
+            st[j, S.integral] = trial
+        integral = st[j, S.integral]
+        tau = offset(p, st, j, min(max(pd + p[j, P.ki] * integral, -lim), lim))
+        out[j, O.tau], out[j, O.e], out[j, O.ed], out[j, O.integral] = tau, e, ed, integral
+
+
 class Pid(Controller):
     """tau = sat(Kp e + Ki*I + Kd ed); I integrates only while that does not deepen saturation."""
 
@@ -25,23 +49,9 @@ class Pid(Controller):
     label = "PID"
     Gains = PidGains
     uses_tde = False
-    _state_names = ("integral",)
+    kernel = step
+    P, S, O = P, S, O
     integral: np.ndarray
-
-    def _update(self, m: Measurement, r: Reference):
-        p = self.p
-        e = r.q - m.q
-        ed = r.dq - m.qd
-        pd = p["kp"] * e + p["kd"] * ed
-        trial = self.integral + self.period * e
-        raw = pd + p["ki"] * trial
-        lim = p["tau_limit"]
-        # Conditional integration (clamping anti-windup): freeze I when saturated the same way.
-        winding = ((raw > lim) & (e > 0)) | ((raw < -lim) & (e < 0))
-        self.integral = np.where(winding, self.integral, trial)
-        tau = np.clip(pd + p["ki"] * self.integral, -lim, lim)
-        self._internals = {"e": e, "ed": ed, "integral": self.integral}
-        return tau
 
     def _absorb(self, dtau):
         ki = self.p["ki"]

@@ -24,8 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.controllers.base import Controller, Measurement, Reference, integrate, limit_direction
-from cdr_rt.controllers.nftsm import lambdas, surface
+from cdr_rt.controllers.base import Controller
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, integrate, layout, limit_direction, njit, \
+    offset, sgn, surface, tde
+from cdr_rt.controllers.nftsm import lambdas
 from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
@@ -68,6 +70,62 @@ def _bcast(*vecs):
     return [v * n if len(v) == 1 else v for v in vecs]
 
 
+P = layout("PidNftsmParams", *TDE_PARAMS, "eta1", "eta2", "rho1", "rho2", "delta", "kp", "ki", "kd", "k1", "k2",
+           "beta", "k3min", "k3max", "k3mid", "eps", "theta", "varphi", "lam1", "lam2", "anti_windup", "windup_band")
+S = layout("PidNftsmState", *TDE_STATE, "int_s", "int_reach", "k3hat", "tau_cmd")
+O = layout("PidNftsmOut", "tau", "e", "ed", "s", "s_pid", "k3hat", "nhat", "int_s", "int_reach")
+
+
+@njit(cache=True, inline="always")
+def adapt(k3_old, a, lo, hi, mid, eps, theta, varphi, T):
+    """One Euler step of eq (14), then kept inside [k3min, k3max].
+
+    At a bound: d/dt k3hat = eps*|sPID|*sgn(k3mid - k3hat) (pushed back inside).
+    Inside: eps*|st|^sgn(|sPID|-Theta)*sgn(|sPID|-Theta), i.e. grows as eps*|sPID|
+    above Theta and shrinks as eps/(|sPID|+varphi) below it (0 exactly at Theta).
+    """
+    d = sgn(a - theta)
+    if k3_old >= hi or k3_old <= lo:
+        rate = eps * (a * sgn(mid - k3_old))
+    else:
+        rate = eps * ((a if d > 0 else -1.0 / (a + varphi)) * (1.0 if d != 0 else 0.0))
+    return min(max(k3_old + T * rate, lo), hi)
+
+
+@njit(cache=True)
+def step(p, st, inp, out, T):
+    for j in range(inp.shape[0]):
+        eta1, eta2, kp, ki, kd = p[j, P.eta1], p[j, P.eta2], p[j, P.kp], p[j, P.ki], p[j, P.kd]
+        lim = limit_direction(p[j, P.anti_windup], st[j, S.tau_cmd], inp[j, IN.tau], p[j, P.windup_band])
+        e = inp[j, IN.rq] - inp[j, IN.q]
+        ed = inp[j, IN.rdq] - inp[j, IN.qd]
+        edd = inp[j, IN.rddq] - inp[j, IN.qdd]
+        w, wd, _ = surface(e, ed, eta1, eta2, p[j, P.rho1], p[j, P.rho2], p[j, P.delta], p[j, P.lam1],
+                           p[j, P.lam2])
+        s = ed + eta1 * e + eta2 * w                                        # (6)
+        sd = edd + eta1 * ed + eta2 * wd                                    # (11)
+        int_s = integrate(st[j, S.int_s], T * s, lim)
+        s_pid = kp * s + ki * int_s + kd * sd                               # (10)
+        sg = sgn(s_pid)
+        a = abs(s_pid)
+        k3_old = st[j, S.k3hat]
+        k3 = adapt(k3_old, a, p[j, P.k3min], p[j, P.k3max], p[j, P.k3mid], p[j, P.eps], p[j, P.theta],
+                   p[j, P.varphi], T)                                       # (14)
+        if lim != 0.0:                                                      # no growth while limited
+            k3 = min(k3, k3_old)
+        reach = p[j, P.k1] * s_pid + p[j, P.k2] * a ** p[j, P.beta] * sg + k3 * sg   # (13)
+        int_reach = integrate(st[j, S.int_reach], T * reach, lim)
+        u = inp[j, IN.rddq] + eta1 * ed + eta2 * wd + (kp * s + ki * int_s + int_reach) / kd   # (16)
+        nhat = tde(p, st, j, inp[j, IN.qdd], inp[j, IN.tau], inp[j, IN.hold], len(S))   # (18)
+        tau = offset(p, st, j, p[j, TP.mbar] * u + nhat)                    # (15), (19)
+        st[j, S.int_s], st[j, S.int_reach], st[j, S.k3hat], st[j, S.tau_cmd] = int_s, int_reach, k3, tau
+        out[j, O.tau], out[j, O.e], out[j, O.ed], out[j, O.s], out[j, O.s_pid] = tau, e, ed, s, s_pid
+        out[j, O.k3hat], out[j, O.nhat], out[j, O.int_s], out[j, O.int_reach] = k3, nhat, int_s, int_reach
+
+
+_adapt = np.vectorize(adapt, otypes=[float])
+
+
 class PidNftsm(Controller):
     """tau = Mbar*u + Nhat (15), u of (16), sPID of (10)-(11), reaching law (13), gain law (14)."""
 
@@ -77,10 +135,12 @@ class PidNftsm(Controller):
     sliding_variable = "s_pid"
     Gains = PidNftsmGains
     gain_bounds = {"k3hat": ("k3min", "k3max")}
-    _state_names = ("int_s", "int_reach", "k3hat", "tau_cmd")
     tracks_command = True
+    kernel = step
+    P, S, O = P, S, O
     int_s: np.ndarray
     int_reach: np.ndarray
+    k3hat: np.ndarray
     tau_cmd: np.ndarray
 
     def __init__(self, params, period, estimation=None, bumpless_time=0.05, torque_lag=0):
@@ -92,50 +152,12 @@ class PidNftsm(Controller):
             p["k3_init"] = p["k3min"]
 
     def _init(self, shape):
-        super()._init(shape)
-        self.k3hat = np.broadcast_to(self.p["k3_init"], shape).astype(float)
-
-    def _update(self, m: Measurement, r: Reference) -> np.ndarray:
-        p = self.p
-        T = self.period
-        e = r.q - m.q
-        ed = r.dq - m.qd
-        edd = r.ddq - m.qdd
-        w, wd, _ = surface(e, ed, p["eta1"], p["eta2"], p["rho1"], p["rho2"], p["delta"], p["lam1"], p["lam2"])
-        s = ed + p["eta1"] * e + p["eta2"] * w                                    # (6)
-        sd = edd + p["eta1"] * ed + p["eta2"] * wd                                # (11)
-        lim = limit_direction(self.tau_cmd, m.tau_last, p["windup_band"]) if p["anti_windup"] else 0.0
-        self.int_s = integrate(self.int_s, T * s, lim)
-        s_pid = p["kp"] * s + p["ki"] * self.int_s + p["kd"] * sd                 # (10)
-        sgn = np.sign(s_pid)
-        a = np.abs(s_pid)
-        k3 = self._adapt(self.k3hat, a)                                           # (14)
-        self.k3hat = np.where(lim != 0, np.minimum(k3, self.k3hat), k3)
-        reach = p["k1"] * s_pid + p["k2"] * a ** p["beta"] * sgn + self.k3hat * sgn  # (13)
-        self.int_reach = integrate(self.int_reach, T * reach, lim)
-        u = r.ddq + p["eta1"] * ed + p["eta2"] * wd + (p["kp"] * s + p["ki"] * self.int_s
-                                                       + self.int_reach) / p["kd"]  # (16)
-        assert self.tde is not None           # uses_tde: made in __init__
-        nhat = self.tde.update(m.qdd, m.tau_last, m.hold)                                 # (18)
-        tau = p["mbar"] * u + nhat                                                # (15), (19)
-        self._internals = {"e": e, "ed": ed, "s": s, "s_pid": s_pid, "k3hat": self.k3hat,
-                           "nhat": nhat, "int_s": self.int_s, "int_reach": self.int_reach}
-        return tau
+        self.k3hat = self.p["k3_init"]
 
     def _adapt(self, k3: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """One Euler step of eq (14), then kept inside [k3min, k3max].
-
-        At a bound: d/dt k3hat = eps*|sPID|*sgn(k3mid - k3hat) (pushed back inside).
-        Inside: eps*|st|^sgn(|sPID|-Theta)*sgn(|sPID|-Theta), i.e. grows as eps*|sPID|
-        above Theta and shrinks as eps/(|sPID|+varphi) below it (0 exactly at Theta).
-        """
+        """eq (14) (the kernel's `adapt`) on arrays."""
         p = self.p
-        lo, hi = p["k3min"], p["k3max"]
-        at_bound = (k3 >= hi) | (k3 <= lo)
-        d = np.sign(a - p["theta"])
-        inside = np.where(d > 0, a, -1.0 / (a + p["varphi"])) * (d != 0)
-        rate = p["eps"] * np.where(at_bound, a * np.sign(p["k3mid"] - k3), inside)
-        return np.clip(k3 + self.period * rate, lo, hi)
+        return _adapt(k3, a, p["k3min"], p["k3max"], p["k3mid"], p["eps"], p["theta"], p["varphi"], self.period)
 
     # Bumpless starts use the base class's decaying torque offset: absorbing the mismatch into
     # int_reach instead acts like an initial sPID error that the reaching law (k1 = 1/s) takes

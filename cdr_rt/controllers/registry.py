@@ -72,3 +72,20 @@ def make_default(type_name: str, n_joints: int, period: float, estimation: Estim
     params = {k: (np.broadcast_to(v, (n_joints,)).copy() if isinstance(v, np.ndarray) else v)
               for k, v in params.items()}
     return cls(params, period, estimation, torque_lag=torque_lag)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every registered law's kernel now, not in the first
+    control cycle: a start, an update with and without hold, the bound watchdog."""
+    from cdr_rt.controllers.base import Measurement, Reference
+    from cdr_rt.controllers.kernel import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        return
+    z = np.zeros(1)
+    for cls in REGISTRY.values():
+        c = make_default(cls.name, 1, 0.001, EstimationConfig())
+        c.reset(Measurement(z, z, z, z), Reference(z, z, z), z)
+        c.update(Measurement(z, z, z, z, True), Reference(z, z, z))
+        c.update(Measurement(z, z, z, z, np.zeros(1, dtype=np.bool_)), Reference(z, z, z))
+        c.gains_out_of_bounds()

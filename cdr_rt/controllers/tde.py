@@ -1,16 +1,48 @@
 """Time-delay estimation (TDE) of the lumped dynamics, eq (18): the model-free part of every TDE law.
 
-Pure math on arrays shaped (..., n_joints). Its inputs are the estimated acceleration and the
-torque that acted; the estimation module provides the first, the loop the second.
+The arithmetic is kernel.tde, run inside each TDE law's kernel; this class holds its
+configuration (Mbar, the delay L, the torque lag, the Nhat filter's coefficients), starts its
+columns of a law's state, and on its own runs eq (18) over rows (tests, studies of the estimate).
+Its inputs are the estimated acceleration and the torque that acted; the estimation module
+provides the first, the loop the second.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-from cdr_rt.estimation import FilterConfig, LowPass
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, layout, njit, tde
+from cdr_rt.estimation import FilterConfig
+
+
+def lowpass_coefficients(cfg: FilterConfig, period: float) -> dict[str, float]:
+    """The Nhat filter's coefficients: order 1 exact pole (alpha); order 2 the bilinear transform
+    with frequency prewarping, so the cutoff is where configured (b0, b1, b2, a1, a2)."""
+    if cfg.order == 1:
+        return {"falpha": 1.0 - math.exp(-2.0 * math.pi * cfg.cutoff_hz * period)}
+    if cfg.order == 2:
+        wc = 2.0 / period * math.tan(math.pi * cfg.cutoff_hz * period)
+        k = 2.0 / period
+        z = cfg.damping
+        a0 = k * k + 2 * z * wc * k + wc * wc
+        return {"fb0": wc * wc / a0, "fb1": 2 * wc * wc / a0, "fb2": wc * wc / a0,
+                "fa1": (2 * wc * wc - 2 * k * k) / a0, "fa2": (k * k - 2 * z * wc * k + wc * wc) / a0}
+    return {}
+
+
+# eq (18) on its own: the shared columns, and Nhat out
+_S = layout("TdeOnly", *TDE_STATE)
+_O = layout("TdeOut", "nhat")
+
+
+@njit(cache=True)
+def step_tde(p, st, inp, out, T):
+    for j in range(inp.shape[0]):
+        out[j, 0] = tde(p, st, j, inp[j, IN.qdd], inp[j, IN.tau], inp[j, IN.hold], len(_S))   # (18)
 
 
 class TimeDelayEstimator:
@@ -33,60 +65,74 @@ class TimeDelayEstimator:
         self.mbar = mbar
         self.delay = int(delay)
         self.torque_lag = int(torque_lag)
-        self.filter = LowPass(nhat_filter, period)
-        self._tau_hist: deque = deque()
-        self._qdd_hist: deque = deque()
-        self.nhat: np.ndarray | None = None
+        self.order = nhat_filter.order
+        self.coefficients = lowpass_coefficients(nhat_filter, period)
+        # history lengths: at call k the pair uses qdd from L-1 calls ago and tau from L-1+lag calls ago
+        self.dt = self.delay - 1 + self.torque_lag
+        self.dq = self.delay - 1
+        self.period = float(period)
         self.held = 0            # calls Nhat was held instead of updated (across feedback gaps)
+        self._st: np.ndarray | None = None
 
+    # ---- as a part of a law's kernel
+    def write_params(self, p: np.ndarray, rows_of: Callable[[Any], np.ndarray]) -> None:
+        """Its parameter columns (kernel.TDE_PARAMS) of a law's rows."""
+        p[:, TP.mbar] = rows_of(self.mbar)
+        p[:, TP.ford] = self.order
+        for name, v in self.coefficients.items():
+            p[:, getattr(TP, name)] = v
+        p[:, TP.dt], p[:, TP.dq] = self.dt, self.dq
+
+    def reset_rows(self, st: np.ndarray, h0: int, tau: np.ndarray, qdd: np.ndarray) -> None:
+        """Start its state columns of a law's rows (tau, qdd shaped as the law's batch): histories
+        full of (tau, qdd), Nhat = tau - Mbar qdd, the filter at steady state on Nhat (no start-up
+        transient; direct form II transposed states for a constant input). h0: where the
+        histories start."""
+        tau = np.asarray(tau, dtype=float)
+        nhat = (tau - self.mbar * np.asarray(qdd, dtype=float)).reshape(-1)
+        tau_rows = tau.reshape(-1)
+        qdd_rows = np.broadcast_to(qdd, tau.shape).reshape(-1)
+        st[:, TS.nhat] = nhat
+        if self.order == 1:
+            st[:, TS.fy] = nhat
+        elif self.order == 2:
+            c = self.coefficients
+            st[:, TS.fy] = nhat
+            st[:, TS.fz1] = nhat * (1.0 - c["fb0"])
+            st[:, TS.fz2] = nhat * (c["fb2"] - c["fa2"])
+        for i in range(self.dt):
+            st[:, h0 + i] = tau_rows
+        for i in range(self.dq):
+            st[:, h0 + self.dt + i] = qdd_rows
+
+    # ---- on its own
     def reset(self, tau: np.ndarray, qdd: np.ndarray) -> None:
         tau = np.asarray(tau, dtype=float)
-        qdd = np.asarray(qdd, dtype=float)
-        # older samples: at call k the pair uses qdd from L-1 calls ago and tau from L-1+lag calls ago
-        self._tau_hist = deque(tau.copy() for _ in range(self.delay - 1 + self.torque_lag))
-        self._qdd_hist = deque(qdd.copy() for _ in range(self.delay - 1))
-        self.nhat = tau - self.mbar * qdd
-        self.filter.reset(self.nhat)
+        shape = np.broadcast_shapes(tau.shape, np.shape(qdd), np.shape(self.mbar))
+        tau = np.broadcast_to(tau, shape)
+        rows = math.prod(shape)
+        self._shape = shape
+        self._p = np.zeros((rows, len(TDE_PARAMS)))
+        self.write_params(self._p, lambda v: np.broadcast_to(np.asarray(v, dtype=float), shape).reshape(-1))
+        self._st = np.zeros((rows, len(_S) + self.dt + self.dq))
+        self._inp = np.zeros((rows, len(IN)))
+        self._out = np.zeros((rows, len(_O)))
+        self.reset_rows(self._st, len(_S), tau, qdd)
 
     def update(self, qdd: np.ndarray, tau_last: np.ndarray, hold: np.ndarray | bool = False) -> np.ndarray:
         """hold: the newest acceleration spans a gap in the feedback (a stalled host, lost frames):
         pairing it with a torque is meaningless, so Nhat keeps its last value and the histories
         move on (the next pairs are consistent again)."""
-        tau_hist, qdd_hist = self._tau_hist, self._qdd_hist
-        # copies: the caller may refill the same arrays next period (the loop's cycle record does)
-        if tau_hist:
-            tau_hist.append(np.array(tau_last, dtype=float))
-            tau_l = tau_hist.popleft()
-        else:
-            tau_l = tau_last
-        if qdd_hist:
-            qdd_hist.append(np.array(qdd, dtype=float))
-            qdd_l = qdd_hist.popleft()
-        else:
-            qdd_l = qdd
-        if self.nhat is not None and np.any(hold):
+        if self._st is None:
+            raise RuntimeError("TimeDelayEstimator: update() before reset()")
+        inp = self._inp
+        for col, x in ((IN.qdd, qdd), (IN.tau, tau_last), (IN.hold, hold)):
+            inp[:, col] = np.broadcast_to(x, self._shape).reshape(-1)
+        if np.any(hold):
             self.held += 1
-            if np.all(hold):
-                return self.nhat
-            # joints without a gap move on; the filter state of a held joint is kept as it was
-            st = self.filter.state()
-            new = self.filter(tau_l - self.mbar * qdd_l)
-            keep = np.asarray(hold, dtype=bool)
-            self.filter.restore({k: np.where(keep, v, getattr(self.filter, k)) if isinstance(v, np.ndarray) else v
-                                 for k, v in st.items()})
-            self.nhat = np.where(keep, self.nhat, new)
-            return self.nhat
-        self.nhat = self.filter(tau_l - self.mbar * qdd_l)
-        return self.nhat
+        step_tde(self._p, self._st, inp, self._out, self.period)
+        return self._out[:, 0].reshape(self._shape).copy()
 
-    def state(self) -> dict:
-        return {"tau_hist": [t.copy() for t in self._tau_hist],
-                "qdd_hist": [q.copy() for q in self._qdd_hist],
-                "nhat": None if self.nhat is None else self.nhat.copy(),
-                "filter": self.filter.state()}
-
-    def restore(self, st: dict) -> None:
-        self._tau_hist = deque(st["tau_hist"])
-        self._qdd_hist = deque(st["qdd_hist"])
-        self.nhat = st["nhat"]
-        self.filter.restore(st["filter"])
+    @property
+    def nhat(self) -> np.ndarray | None:
+        return None if self._st is None else self._st[:, TS.nhat].reshape(self._shape)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cdr_rt.controllers.base import Controller, Measurement, Reference
+from cdr_rt.controllers.base import Controller
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, layout, njit, offset, tde
 from cdr_rt.schema import Vec, positive, spec
 
 
@@ -15,16 +16,24 @@ class TdePdGains:
     mbar: Vec = spec(0.15, positive(), doc="Mbar [kg m^2]")
 
 
+P = layout("TdePdParams", *TDE_PARAMS, "kp", "kd")
+S = layout("TdePdState", *TDE_STATE)
+O = layout("TdePdOut", "tau", "e", "ed", "nhat")
+
+
+@njit(cache=True)
+def step(p, st, inp, out, T):
+    for j in range(inp.shape[0]):
+        e = inp[j, IN.rq] - inp[j, IN.q]
+        ed = inp[j, IN.rdq] - inp[j, IN.qd]
+        nhat = tde(p, st, j, inp[j, IN.qdd], inp[j, IN.tau], inp[j, IN.hold], len(S))   # (18)
+        tau = offset(p, st, j, p[j, TP.mbar] * (inp[j, IN.rddq] + p[j, P.kd] * ed + p[j, P.kp] * e) + nhat)
+        out[j, O.tau], out[j, O.e], out[j, O.ed], out[j, O.nhat] = tau, e, ed, nhat
+
+
 class TdePd(Controller):
     name = "tde_pd"
     label = "TDE-PD"
     Gains = TdePdGains
-
-    def _update(self, m: Measurement, r: Reference):
-        p = self.p
-        e = r.q - m.q
-        ed = r.dq - m.qd
-        assert self.tde is not None           # uses_tde: made in __init__
-        nhat = self.tde.update(m.qdd, m.tau_last, m.hold)
-        self._internals = {"e": e, "ed": ed, "nhat": nhat}
-        return p["mbar"] * (r.ddq + p["kd"] * ed + p["kp"] * e) + nhat
+    kernel = step
+    P, S, O = P, S, O

@@ -12,7 +12,9 @@ from typing import Literal
 
 import numpy as np
 
-from cdr_rt.controllers.base import Controller, Measurement, Reference, integrate, limit_direction
+from cdr_rt.controllers.base import Controller
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, integrate, layout, limit_direction, njit, \
+    offset, sgn, tde
 from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
@@ -52,6 +54,46 @@ class VanPidNftsmGains:
             err("k4_init", f"must not exceed k4_max, got k4_init={self.k4_init}, k4_max={self.k4_max}")
 
 
+P = layout("VanPidNftsmParams", *TDE_PARAMS, "th1", "th2", "mu1", "mu2", "k1p", "k1i", "k1d", "c", "a", "xi",
+           "ed_floor", "eq26", "k4_max", "anti_windup", "windup_band")
+S = layout("VanPidNftsmState", *TDE_STATE, "int_s1", "int_sw", "k4hat", "tau_cmd")
+O = layout("VanPidNftsmOut", "tau", "e", "ed", "s1", "s1_pid", "k4hat", "u_hat", "ed_singular", "nhat")
+
+
+@njit(cache=True)
+def step(p, st, inp, out, T):
+    for j in range(inp.shape[0]):
+        th1, th2, mu1, mu2 = p[j, P.th1], p[j, P.th2], p[j, P.mu1], p[j, P.mu2]
+        k1p, k1i, k1d = p[j, P.k1p], p[j, P.k1i], p[j, P.k1d]
+        lim = limit_direction(p[j, P.anti_windup], st[j, S.tau_cmd], inp[j, IN.tau], p[j, P.windup_band])
+        e = inp[j, IN.rq] - inp[j, IN.q]
+        ed = inp[j, IN.rdq] - inp[j, IN.qd]
+        edd = inp[j, IN.rddq] - inp[j, IN.qdd]
+        ae, aed = abs(e), abs(ed)
+        aed_f = max(aed, p[j, P.ed_floor])
+        ge = ((ae if ae > 0.0 else 1.0) ** (th1 - 1.0)) * (1.0 if ae > 0.0 else 0.0)   # |e|^(th1-1), th1 > 1
+        ged = aed ** (th2 - 1.0)                                            # |ed|^(th2-1), 0 at ed = 0
+        s1 = e + mu1 * ge * e + mu2 * aed ** th2 * sgn(ed)                  # (20)
+        s1d = ed + mu1 * th1 * ge * ed + mu2 * th2 * ged * edd              # (21)
+        int_s1 = integrate(st[j, S.int_s1], T * s1, lim)
+        s1_pid = k1p * s1 + k1i * int_s1 + k1d * s1d                        # (21)
+        rate = abs(s1_pid) / p[j, P.c]                                      # (23)
+        if p[j, P.eq26] > 0.5 and abs(s1_pid) < p[j, P.xi]:                 # (26)
+            rate = 0.0
+        if lim != 0.0:                                                      # frozen while limited
+            rate = 0.0
+        k4 = min(st[j, S.k4hat] + T * rate, p[j, P.k4_max])
+        int_sw = integrate(st[j, S.int_sw], T * (k4 + p[j, P.a]) * sgn(s1_pid), lim)   # (22)
+        sing = aed_f ** (1.0 - th2)                                         # |ed|^(1-th2)
+        u_hat = sing / (mu2 * th2 * k1d) * (k1p * s1 + k1i * int_s1 + int_sw)
+        u1 = inp[j, IN.rddq] + (1.0 + mu1 * th1 * ge) * aed ** (2.0 - th2) * sgn(ed) / (mu2 * th2) + u_hat   # (25)
+        nhat = tde(p, st, j, inp[j, IN.qdd], inp[j, IN.tau], inp[j, IN.hold], len(S))   # (18)
+        tau = offset(p, st, j, p[j, TP.mbar] * u1 + nhat)                   # (24)
+        st[j, S.int_s1], st[j, S.int_sw], st[j, S.k4hat], st[j, S.tau_cmd] = int_s1, int_sw, k4, tau
+        out[j, O.tau], out[j, O.e], out[j, O.ed], out[j, O.s1], out[j, O.s1_pid] = tau, e, ed, s1, s1_pid
+        out[j, O.k4hat], out[j, O.u_hat], out[j, O.ed_singular], out[j, O.nhat] = k4, u_hat, sing, nhat
+
+
 class VanPidNftsm(Controller):
     """tau1 = Mbar*u1 + Nhat (24) with u1 of (25); u_hat is the singular |ed|^(1-th2) term."""
 
@@ -61,51 +103,20 @@ class VanPidNftsm(Controller):
     gain_bounds = {"k4hat": (None, "k4_max")}
     sliding_variable = "s1_pid"
     Gains = VanPidNftsmGains
-    _state_names = ("int_s1", "int_sw", "k4hat", "tau_cmd")
     tracks_command = True
+    kernel = step
+    P, S, O = P, S, O
     int_s1: np.ndarray
     int_sw: np.ndarray
+    k4hat: np.ndarray
     tau_cmd: np.ndarray
 
+    def param(self, name):
+        if name == "eq26":
+            return 1.0 if self.p.get("adaptation") == "eq26" else 0.0
+        if name == "k4_max" and self.p["k4_max"] is None:      # the paper's: unbounded
+            return np.inf
+        return self.p[name]
+
     def _init(self, shape):
-        super()._init(shape)
-        self.k4hat = np.broadcast_to(self.p["k4_init"], shape).astype(float)
-        if self.p["k4_max"] is None:          # the paper's: unbounded (both paths read a number)
-            self.p["k4_max"] = np.array(np.inf)
-
-    def _update(self, m: Measurement, r: Reference):
-        p = self.p
-        T = self.period
-        e = r.q - m.q
-        ed = r.dq - m.qd
-        edd = r.ddq - m.qdd
-        ae, aed = np.abs(e), np.abs(ed)
-        aed_f = np.maximum(aed, p["ed_floor"])
-        ge = np.where(ae > 0, ae, 1.0) ** (p["th1"] - 1.0) * (ae > 0)      # |e|^(th1-1), th1 > 1
-        ged = aed ** (p["th2"] - 1.0)                                      # |ed|^(th2-1), 0 at ed = 0
-        s1 = e + p["mu1"] * ge * e + p["mu2"] * aed ** p["th2"] * np.sign(ed)          # (20)
-        s1d = ed + p["mu1"] * p["th1"] * ge * ed + p["mu2"] * p["th2"] * ged * edd     # (21)
-        lim = limit_direction(self.tau_cmd, m.tau_last, p["windup_band"]) if p["anti_windup"] else 0.0
-        self.int_s1 = integrate(self.int_s1, T * s1, lim)
-        s1_pid = p["k1p"] * s1 + p["k1i"] * self.int_s1 + p["k1d"] * s1d               # (21)
-        rate = np.abs(s1_pid) / p["c"]                                                 # (23)
-        if p["adaptation"] == "eq26":
-            rate = np.where(np.abs(s1_pid) < p["xi"], 0.0, rate)                       # (26)
-        rate = np.where(lim != 0, 0.0, rate)                                           # frozen while limited
-        self.k4hat = np.minimum(self.k4hat + T * rate, p["k4_max"])
-        self.int_sw = integrate(self.int_sw, T * (self.k4hat + p["a"]) * np.sign(s1_pid), lim)  # (22)
-        sing = aed_f ** (1.0 - p["th2"])                                               # |ed|^(1-th2)
-        u_hat = sing / (p["mu2"] * p["th2"] * p["k1d"]) * (p["k1p"] * s1 + p["k1i"] * self.int_s1
-                                                          + self.int_sw)
-        u1 = (r.ddq + (1.0 + p["mu1"] * p["th1"] * ge) * aed ** (2.0 - p["th2"]) * np.sign(ed)
-              / (p["mu2"] * p["th2"]) + u_hat)                                         # (25)
-        assert self.tde is not None           # uses_tde: made in __init__
-        nhat = self.tde.update(m.qdd, m.tau_last, m.hold)
-        self._internals = {"e": e, "ed": ed, "s1": s1, "s1_pid": s1_pid, "k4hat": self.k4hat,
-                           "u_hat": u_hat, "ed_singular": sing, "nhat": nhat}
-        return p["mbar"] * u1 + nhat                                                   # (24)
-
-    def _absorb(self, dtau):
-        # tau is linear in int_sw with slope Mbar*|ed|^(1-th2)/(mu2 th2 k1D); that slope is
-        # state dependent, so the decaying offset of the base class is the safe choice.
-        super()._absorb(dtau)
+        self.k4hat = self.p["k4_init"]

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cdr_rt.controllers.base import Controller, Measurement, Reference, sig
-from cdr_rt.controllers.nftsm import lambdas, surface
+from cdr_rt.controllers.base import Controller
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, layout, njit, offset, sig, surface, tde
+from cdr_rt.controllers.nftsm import lambdas
 from cdr_rt.schema import Vec, in_range, positive, spec
 
 
@@ -22,6 +23,27 @@ class WangNftsmGains:
     mbar: Vec = spec(0.15, positive(), doc="Mbar [kg m^2]")
 
 
+P = layout("WangNftsmParams", *TDE_PARAMS, "eta1", "eta2", "rho1", "rho2", "delta", "k1", "k2", "beta", "lam1",
+           "lam2")
+S = layout("WangNftsmState", *TDE_STATE)
+O = layout("WangNftsmOut", "tau", "e", "ed", "s", "nhat")
+
+
+@njit(cache=True)
+def step(p, st, inp, out, T):
+    for j in range(inp.shape[0]):
+        eta1, eta2 = p[j, P.eta1], p[j, P.eta2]
+        e = inp[j, IN.rq] - inp[j, IN.q]
+        ed = inp[j, IN.rdq] - inp[j, IN.qd]
+        w, wd, _ = surface(e, ed, eta1, eta2, p[j, P.rho1], p[j, P.rho2], p[j, P.delta], p[j, P.lam1],
+                           p[j, P.lam2])
+        s = ed + eta1 * e + eta2 * w                                        # (6)
+        u = inp[j, IN.rddq] + eta1 * ed + eta2 * wd + p[j, P.k1] * s + p[j, P.k2] * sig(s, p[j, P.beta])
+        nhat = tde(p, st, j, inp[j, IN.qdd], inp[j, IN.tau], inp[j, IN.hold], len(S))   # (18)
+        tau = offset(p, st, j, p[j, TP.mbar] * u + nhat)                    # (27)
+        out[j, O.tau], out[j, O.e], out[j, O.ed], out[j, O.s], out[j, O.nhat] = tau, e, ed, s, nhat
+
+
 class WangNftsm(Controller):
     """tau = Mbar*(qdd_d + eta1 ed + eta2 wd + k1 s + k2 sig(s)^beta) + Nhat, eq (27)."""
 
@@ -29,19 +51,9 @@ class WangNftsm(Controller):
     label = "TDE-NFTSM (Y. Wang)"
     sliding_variable = "s"
     Gains = WangNftsmGains
+    kernel = step
+    P, S, O = P, S, O
 
     def __init__(self, params, period, estimation=None, bumpless_time=0.05, torque_lag=0):
         super().__init__(params, period, estimation, bumpless_time, torque_lag)
         self.p["lam1"], self.p["lam2"] = lambdas(self.p["rho1"], self.p["rho2"], self.p["delta"])
-
-    def _update(self, m: Measurement, r: Reference):
-        p = self.p
-        e = r.q - m.q
-        ed = r.dq - m.qd
-        w, wd, _ = surface(e, ed, p["eta1"], p["eta2"], p["rho1"], p["rho2"], p["delta"], p["lam1"], p["lam2"])
-        s = ed + p["eta1"] * e + p["eta2"] * w
-        u = r.ddq + p["eta1"] * ed + p["eta2"] * wd + p["k1"] * s + p["k2"] * sig(s, p["beta"])
-        assert self.tde is not None           # uses_tde: made in __init__
-        nhat = self.tde.update(m.qdd, m.tau_last, m.hold)
-        self._internals = {"e": e, "ed": ed, "s": s, "nhat": nhat}
-        return p["mbar"] * u + nhat
