@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, fill_inputs, first_out_of_bounds
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, all_finite, fill_inputs, first_out_of_bounds
 from cdr_rt.controllers.tde import TimeDelayEstimator
 from cdr_rt.estimation import EstimationConfig
 
@@ -180,7 +180,7 @@ class Controller:
 
     def internals_finite(self) -> bool:
         """Is every internal (and the torque) finite? Columns of one array: one sum tests them all."""
-        return math.isfinite(float(self._out.sum()))
+        return bool(all_finite(self._out))
 
     def gains_out_of_bounds(self) -> list[str]:
         """Names of adaptive gains outside their configured bounds (the safety stage faults on these)."""

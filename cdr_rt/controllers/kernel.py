@@ -14,6 +14,7 @@ the decaying bumpless offset (`offset`).
 
 from __future__ import annotations
 
+import math
 from collections import namedtuple
 from typing import Any
 
@@ -171,3 +172,13 @@ def first_out_of_bounds(st, cols, lo, hi):
             if v < lo[g, j] or v > hi[g, j]:
                 return g
     return -1
+
+
+@njit(cache=True)
+def all_finite(a):
+    """Is every element of a 2-D array finite? (NaN and inf survive a sum: one pass.)"""
+    total = 0.0
+    for j in range(a.shape[0]):
+        for c in range(a.shape[1]):
+            total += a[j, c]
+    return math.isfinite(total)

@@ -82,10 +82,11 @@ def warm_up() -> None:
 
     if not HAVE_NUMBA:
         return
-    z = np.zeros(1)
+    z = np.zeros(2)
     for cls in REGISTRY.values():
-        c = make_default(cls.name, 1, 0.001, EstimationConfig())
+        c = make_default(cls.name, 2, 0.001, EstimationConfig())     # the defaults are for 2 joints
         c.reset(Measurement(z, z, z, z), Reference(z, z, z), z)
         c.update(Measurement(z, z, z, z, True), Reference(z, z, z))
-        c.update(Measurement(z, z, z, z, np.zeros(1, dtype=np.bool_)), Reference(z, z, z))
+        c.update(Measurement(z, z, z, z, np.zeros(2, dtype=np.bool_)), Reference(z, z, z))
         c.gains_out_of_bounds()
+        c.internals_finite()

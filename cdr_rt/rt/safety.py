@@ -2,6 +2,10 @@
 
 Every limit comes from config. A fault latches: motion never resumes by itself, only
 after an explicit reset. Pure logic: no CAN, no clock (times are arguments).
+
+Each check is written once, as a compiled verdict over the joints (numba, the `sim` extra; plain
+Python without it): the common case (all within limits) costs one call, and only a hit is
+diagnosed here into a Fault with its message.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from cdr_rt.controllers import Controller, Reference
-from cdr_rt.controllers.lean import HAVE_NUMBA, LeanController, njit
+from cdr_rt.controllers.kernel import HAVE_NUMBA, njit
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +64,6 @@ class Safety:
         self.names = [j.name for j in joints]
         lim = [j.limits for j in joints]
         self.tau_max = np.array([l.torque for l in lim])
-        self._neg_tau_max = -self.tau_max
         self.tau_fault = self.tau_max * cfg.torque_fault_ratio
         rate = [l.torque_rate if l.torque_rate is not None else math.inf for l in lim]
         self.dtau_max = np.array(rate) * period
@@ -80,21 +83,18 @@ class Safety:
         self.ref_clamped = np.zeros(len(joints), dtype=np.int64)
         self.last_tau = np.zeros(len(joints))
         self.faults_seen: list[Fault] = []
-        # the lean path's guards: one compiled test each for the common case (cdr_rt.rt.loop)
-        self.fast = fast and HAVE_NUMBA
+        # state_ok before the stages that clamp and diagnose (cdr_rt.rt.loop); the same checks either way
+        self.fast = fast
         self._tau_out = np.zeros(len(joints))
-        self._fast_counts = np.zeros((2, len(joints)), dtype=np.int64)
-        if self.fast:
+        self._counts = np.zeros((2, len(joints)), dtype=np.int64)
+        if HAVE_NUMBA:
             self._warm()
 
     def _warm(self) -> None:
-        """Compile (or load from numba's cache) the guards now, not in the first control cycle."""
+        """Compile (or load from numba's cache) the checks now, not in the first control cycle."""
         z = np.zeros(len(self.names))
         self.state_ok(z, z, Reference(z, z, z))
-        out, st = np.zeros((len(self.names), 2)), np.zeros((len(self.names), 1))
-        _torque_ok(z, out, st, np.zeros(0, dtype=np.int64), np.zeros((0, len(self.names))),
-                   np.zeros((0, len(self.names))), self.tau_fault, self.tau_max, self.dtau_max, False,
-                   z.copy(), z.copy(), np.zeros((2, len(self.names)), dtype=np.int64))
+        _limit(z, self.tau_fault, self.tau_max, self.dtau_max, False, z.copy(), z.copy(), self._counts.copy())
 
     # ------------------------------------------------------------------ latch
     def trip(self, cause: str, joint: int | str | None, detail: str, cycle: int, t: float, **values) -> Fault:
@@ -112,6 +112,8 @@ class Safety:
     # ------------------------------------------------------------------ stages
     def clamp_reference(self, ref: Reference) -> Reference:
         """Soft position limits: the reference is kept inside the hard limits by the margin."""
+        if _ref_inside(ref.q, self.soft_min, self.soft_max):
+            return ref
         q = np.minimum(np.maximum(ref.q, self.soft_min), self.soft_max)
         if np.any(q != ref.q):
             hit = q != ref.q
@@ -126,50 +128,29 @@ class Safety:
         return _state_ok(q, qd, ref.q, self.soft_min, self.soft_max, self.q_min, self.q_max, self.qd_max,
                          self.e_max)
 
-    def torque_ok(self, ctrl: LeanController, tau: np.ndarray) -> np.ndarray | None:
-        """The common case of check_controller + limit_torque for a lean controller, in one
-        compiled call: every gain inside its bounds, every internal and torque finite and in range;
-        then the clamp and the rate limit, with their counters. None: run those two instead (the
-        controller's state is untouched, so they find and diagnose the same thing)."""
-        b = ctrl.gain_guard
-        n = _torque_ok(tau, ctrl.kernel_out, ctrl.kernel_state, b[0], b[1], b[2], self.tau_fault, self.tau_max,
-                       self.dtau_max, self._rate_limits, self.last_tau, self._tau_out, self._fast_counts)
-        if n < 0:
+    def torque_ok(self, ctrl: Controller, tau: np.ndarray) -> np.ndarray | None:
+        """check_controller + limit_torque where neither finds a fault (the same checks). None:
+        run those two instead (nothing was changed, so they find and diagnose the same thing)."""
+        if ctrl.gains_out_of_bounds() or not ctrl.internals_finite():
             return None
-        if n:
-            c = self._fast_counts
-            self.clamped += c[0]
-            self.rate_limited += c[1]
-            self.clamped_total += int(c[0].sum())
-        return self._tau_out
+        return self._limited(tau)
 
     def check_state(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> None:
         if self.fault is not None:
             return
-        # one fused test for the common case (all fine); the diagnosis below only on a hit
-        if ((q >= self.q_min) & (q <= self.q_max) & (np.abs(qd) <= self.qd_max)
-                & (np.abs(ref.q - q) <= self.e_max)).all():
+        code, j = _state_code(q, qd, ref.q, self.q_min, self.q_max, self.qd_max, self.e_max)
+        if code == _OK:
             return
-        if not np.isfinite(q).all():
-            j = int(np.argmin(np.isfinite(q)))
+        if code == _BAD:
             self.trip(BAD_FEEDBACK, j, f"position is {q[j]}", cycle, t, q=q)
-            return
-        out = (q < self.q_min) | (q > self.q_max)
-        if np.any(out):
-            j = int(np.argmax(out))
+        elif code == _POSITION:
             self.trip(POSITION_LIMIT, j, f"position {math.degrees(q[j]):.2f} deg outside the hard limits "
                       f"[{math.degrees(self.q_min[j]):.1f}, {math.degrees(self.q_max[j]):.1f}] deg", cycle, t, q=q)
-            return
-        fast = np.abs(qd) > self.qd_max
-        if np.any(fast):
-            j = int(np.argmax(fast))
+        elif code == _VELOCITY:
             self.trip(VELOCITY_LIMIT, j, f"velocity {math.degrees(qd[j]):.1f} deg/s above "
                       f"{math.degrees(self.qd_max[j]):.1f} deg/s", cycle, t, qd=qd)
-            return
-        e = np.abs(ref.q - q)
-        far = e > self.e_max
-        if np.any(far):
-            j = int(np.argmax(far))
+        else:
+            e = np.abs(ref.q - q)
             self.trip(TRACKING_ERROR, j, f"tracking error {math.degrees(e[j]):.2f} deg above "
                       f"{math.degrees(self.e_max[j]):.1f} deg", cycle, t, e=e)
 
@@ -203,7 +184,7 @@ class Safety:
             self.trip(OVERRUN, None, f"{streak} consecutive overruns (policy: fault after {fault_after})",
                       rec.k, rec.t)
 
-    def check_controller(self, ctrl: Controller | LeanController, cycle: int, t: float) -> None:
+    def check_controller(self, ctrl: Controller, cycle: int, t: float) -> None:
         if self.fault is not None:
             return
         bad = ctrl.gains_out_of_bounds()
@@ -221,13 +202,9 @@ class Safety:
 
     def limit_torque(self, tau: np.ndarray, cycle: int, t: float) -> np.ndarray:
         """Clamp and rate-limit; non-finite or far out-of-range torque is a fault (and becomes 0)."""
-        if (np.abs(tau) <= self.tau_fault).all():      # finite and in range: the common case, one test
-            out = np.minimum(np.maximum(tau, self._neg_tau_max), self.tau_max)
-            clamped = out != tau
-            if clamped.any():
-                self.clamped += clamped
-                self.clamped_total += int(clamped.sum())
-            return self._rate_limit(out)
+        out = self._limited(tau)
+        if out is not None:
+            return out
         if not np.isfinite(tau).all():
             j = int(np.argmin(np.isfinite(tau)))
             self.trip(NONFINITE_TORQUE, j, f"controller torque is {tau[j]}", cycle, t, tau=tau)
@@ -237,50 +214,76 @@ class Safety:
                   f"({self.cfg.torque_fault_ratio:g} x the limit)", cycle, t, tau=tau)
         return np.zeros_like(self.last_tau)
 
-    def _rate_limit(self, out: np.ndarray) -> np.ndarray:
-        if self._rate_limits:
-            lo, hi = self.last_tau - self.dtau_max, self.last_tau + self.dtau_max
-            limited = np.minimum(np.maximum(out, lo), hi)
-            self.rate_limited += limited != out
-            out = limited
-        self.last_tau[:] = out              # in place: the compiled guard (torque_ok) writes it too
-        return out
+    def _limited(self, tau: np.ndarray) -> np.ndarray | None:
+        """The clamp and the rate limit with their counters (into last_tau and a buffer reused each
+        cycle); None, with nothing changed, where a torque is not finite or beyond the fault ratio."""
+        n = _limit(tau, self.tau_fault, self.tau_max, self.dtau_max, self._rate_limits, self.last_tau,
+                   self._tau_out, self._counts)
+        if n < 0:
+            return None
+        if n:
+            c = self._counts
+            self.clamped += c[0]
+            self.rate_limited += c[1]
+            self.clamped_total += int(c[0].sum())
+        return self._tau_out
 
     def counters(self) -> dict[str, list[int]]:
         return {"torque_clamped": self.clamped.tolist(), "torque_rate_limited": self.rate_limited.tolist(),
                 "reference_clamped": self.ref_clamped.tolist()}
 
 
+_OK, _BAD, _POSITION, _VELOCITY, _TRACKING = range(5)
+
+
 @njit(cache=True)
-def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
-    for j in range(q.shape[0]):
-        r = rq[j]
-        if not (soft_min[j] <= r <= soft_max[j]):       # also False for a NaN
-            return False
+def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
+    """(verdict, joint): _OK, or the first cause in the order bad feedback (a position not finite),
+    position, velocity, tracking error, each at its first joint."""
+    n = q.shape[0]
+    for j in range(n):
         x = q[j]
-        if not (q_min[j] <= x <= q_max[j] and abs(qd[j]) <= qd_max[j] and abs(r - x) <= e_max[j]):
+        if not (q_min[j] <= x <= q_max[j] and abs(qd[j]) <= qd_max[j] and abs(rq[j] - x) <= e_max[j]):
+            break
+    else:
+        return _OK, -1
+    for j in range(n):
+        if not math.isfinite(q[j]):
+            return _BAD, j
+    for j in range(n):
+        if q[j] < q_min[j] or q[j] > q_max[j]:
+            return _POSITION, j
+    for j in range(n):
+        if abs(qd[j]) > qd_max[j]:
+            return _VELOCITY, j
+    for j in range(n):
+        if abs(rq[j] - q[j]) > e_max[j]:
+            return _TRACKING, j
+    return _OK, -1                      # a velocity or reference that is not a number: no verdict here
+
+
+@njit(cache=True)
+def _ref_inside(rq, soft_min, soft_max):
+    for j in range(rq.shape[0]):
+        if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
             return False
     return True
 
 
 @njit(cache=True)
-def _torque_ok(tau, out, st, cols, lo, hi, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
-    """-1: a gain out of bounds, an internal (out) not finite, a torque not finite or beyond the
-    fault ratio (the caller diagnoses; nothing changed). Else: tau clamped and rate-limited into
-    tau_out and last_tau, the clamps and rate limits per joint in counts, their number returned."""
+def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
+    return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
+
+
+@njit(cache=True)
+def _limit(tau, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
+    """-1 where a torque is not finite or beyond the fault ratio (nothing changed). Else tau clamped
+    to +-tau_max and (rate) kept within dtau_max of last_tau, into tau_out and last_tau; the clamps
+    and rate limits per joint in counts, their number returned."""
     n = tau.shape[0]
-    total = 0.0
     for j in range(n):
-        for c in range(out.shape[1]):
-            total += out[j, c]
-        for g in range(cols.shape[0]):
-            v = st[j, cols[g]]
-            if v < lo[g, j] or v > hi[g, j]:
-                return -1
         if not abs(tau[j]) <= tau_fault[j]:
             return -1
-    if not math.isfinite(total):
-        return -1
     hits = 0
     for j in range(n):
         x = tau[j]
