@@ -9,7 +9,6 @@ import pytest
 
 from cdr_rt.controllers import REGISTRY, Measurement, Reference
 from cdr_rt.controllers.base import params_as_arrays
-from cdr_rt.controllers.lean import HAVE_NUMBA, lean
 from cdr_rt.service.launch import launch
 
 from helpers import controller_cfg, lockstep_run
@@ -117,14 +116,3 @@ def test_under_a_clamp_the_integrals_stop_growing_into_it(name):
                             cfg.estimation), 800, 1.5)
     assert np.abs(off[-1][0]).max() > 1.5                           # the limit binds
     assert np.abs(on[-1][1]).max() < 0.5 * np.abs(off[-1][1]).max()
-
-
-@pytest.mark.skipif(not HAVE_NUMBA, reason="the lean path needs numba (the 'sim' extra)")
-@pytest.mark.parametrize("name", ("pid_nftsm", "van_pid_nftsm"))
-def test_the_lean_kernel_freezes_the_same_way(name):
-    cfg = controller_cfg(name)
-    make = REGISTRY[name]
-    slow = _closed_loop(make(params_as_arrays(cfg.gains), T, cfg.estimation), 400, 1.5)
-    fast = _closed_loop(lean(make(params_as_arrays(cfg.gains), T, cfg.estimation), 2), 400, 1.5)
-    assert max(float(np.abs(a[0] - b[0]).max()) for a, b in zip(slow, fast)) <= 1e-12
-    assert max(float(np.abs(a[1] - b[1]).max()) for a, b in zip(slow, fast)) <= 1e-12

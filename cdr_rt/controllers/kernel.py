@@ -32,7 +32,7 @@ except ImportError:  # pragma: no cover - exercised only without the extra
 def layout(name: str, *names: str) -> Any:
     """Column numbers by name (a namedtuple of 0, 1, ...): numba reads a global one as constants,
     so `p[j, P.kp]` costs what `p[j, 5]` does. len(layout) is the number of columns."""
-    return namedtuple(name, names)(*range(len(names)))  # type: ignore[misc]
+    return namedtuple(name, names)(*range(len(names)))
 
 
 # the kernels' inputs per row

@@ -25,8 +25,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdr_rt.controllers.base import Controller
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, integrate, layout, limit_direction, njit, \
-    offset, sgn, surface, tde
+from cdr_rt.controllers.kernel import (
+    IN,
+    TDE_PARAMS,
+    TDE_STATE,
+    TP,
+    integrate,
+    layout,
+    limit_direction,
+    njit,
+    offset,
+    sgn,
+    surface,
+    tde,
+)
 from cdr_rt.controllers.nftsm import lambdas
 from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 

@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from cdr_rt.controllers.base import Controller, params_as_arrays
+from cdr_rt.controllers.base import Controller, Measurement, Reference, params_as_arrays
+from cdr_rt.controllers.kernel import HAVE_NUMBA
 from cdr_rt.estimation import EstimationConfig
 
 REGISTRY: dict[str, type[Controller]] = {}
@@ -77,9 +78,6 @@ def make_default(type_name: str, n_joints: int, period: float, estimation: Estim
 def warm_up() -> None:
     """Compile (or load from numba's cache) every registered law's kernel now, not in the first
     control cycle: a start, an update with and without hold, the bound watchdog."""
-    from cdr_rt.controllers.base import Measurement, Reference
-    from cdr_rt.controllers.kernel import HAVE_NUMBA
-
     if not HAVE_NUMBA:
         return
     z = np.zeros(2)

@@ -13,8 +13,19 @@ from typing import Literal
 import numpy as np
 
 from cdr_rt.controllers.base import Controller
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, integrate, layout, limit_direction, njit, \
-    offset, sgn, tde
+from cdr_rt.controllers.kernel import (
+    IN,
+    TDE_PARAMS,
+    TDE_STATE,
+    TP,
+    integrate,
+    layout,
+    limit_direction,
+    njit,
+    offset,
+    sgn,
+    tde,
+)
 from cdr_rt.schema import Vec, in_range, nonneg, positive, spec
 
 
