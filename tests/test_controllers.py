@@ -171,7 +171,7 @@ def test_batched_update_equals_one_at_a_time(name):
         tb = batched.update(m, r)
         for i, s in enumerate(singles):
             ts = s.update(Measurement(m.q[i], m.qd[i], m.qdd[i], m.tau_last[i]), Reference(r.q[i], r.dq[i], r.ddq[i]))
-            np.testing.assert_allclose(tb[i], ts, rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(tb[i], ts)          # one kernel: a batch is its rows
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)

@@ -94,6 +94,8 @@ class Safety:
         """Compile (or load from numba's cache) the checks now, not in the first control cycle."""
         z = np.zeros(len(self.names))
         self.state_ok(z, z, Reference(z, z, z))
+        _ref_inside(z, self.soft_min, self.soft_max)
+        _state_code(z, z, z, self.q_min, self.q_max, self.qd_max, self.e_max)
         _limit(z, self.tau_fault, self.tau_max, self.dtau_max, False, z.copy(), z.copy(), self._counts.copy())
 
     # ------------------------------------------------------------------ latch
