@@ -29,6 +29,13 @@ except ImportError:  # pragma: no cover - exercised only without the extra
         return (lambda f: f) if not (a and callable(a[0])) else a[0]
 
 
+def row_kernel(f: Any) -> Any:
+    """A law's kernel, compiled without reference counting: it allocates nothing, and counting the
+    arrays it hands to the shared helpers below would cost more than a row's arithmetic (a batch
+    of 2000 rows ~20x slower)."""
+    return njit(cache=True, _nrt=False)(f)
+
+
 def layout(name: str, *names: str) -> Any:
     """Column numbers by name (a namedtuple of 0, 1, ...): numba reads a global one as constants,
     so `p[j, P.kp]` costs what `p[j, 5]` does. len(layout) is the number of columns."""

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdr_rt.controllers.base import Controller
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, layout, njit, offset
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, layout, offset, row_kernel
 from cdr_rt.schema import Vec, nonneg, positive, spec
 
 
@@ -25,7 +25,7 @@ S = layout("PidState", *TDE_STATE, "integral")
 O = layout("PidOut", "tau", "e", "ed", "integral")
 
 
-@njit(cache=True)
+@row_kernel
 def step(p, st, inp, out, T):
     for j in range(inp.shape[0]):
         lim = p[j, P.tau_limit]

@@ -35,6 +35,7 @@ from cdr_rt.controllers.kernel import (
     limit_direction,
     njit,
     offset,
+    row_kernel,
     sgn,
     surface,
     tde,
@@ -104,7 +105,7 @@ def adapt(k3_old, a, lo, hi, mid, eps, theta, varphi, T):
     return min(max(k3_old + T * rate, lo), hi)
 
 
-@njit(cache=True)
+@row_kernel
 def step(p, st, inp, out, T):
     for j in range(inp.shape[0]):
         eta1, eta2, kp, ki, kd = p[j, P.eta1], p[j, P.eta2], p[j, P.kp], p[j, P.ki], p[j, P.kd]

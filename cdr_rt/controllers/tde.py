@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, layout, njit, tde
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, layout, row_kernel, tde
 from cdr_rt.estimation import FilterConfig
 
 
@@ -39,7 +39,7 @@ _S = layout("TdeOnly", *TDE_STATE)
 _O = layout("TdeOut", "nhat")
 
 
-@njit(cache=True)
+@row_kernel
 def step_tde(p, st, inp, out, T):
     for j in range(inp.shape[0]):
         out[j, 0] = tde(p, st, j, inp[j, IN.qdd], inp[j, IN.tau], inp[j, IN.hold], len(_S))   # (18)

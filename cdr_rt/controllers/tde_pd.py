@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cdr_rt.controllers.base import Controller
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, layout, njit, offset, tde
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, layout, offset, row_kernel, tde
 from cdr_rt.schema import Vec, positive, spec
 
 
@@ -21,7 +21,7 @@ S = layout("TdePdState", *TDE_STATE)
 O = layout("TdePdOut", "tau", "e", "ed", "nhat")
 
 
-@njit(cache=True)
+@row_kernel
 def step(p, st, inp, out, T):
     for j in range(inp.shape[0]):
         e = inp[j, IN.rq] - inp[j, IN.q]

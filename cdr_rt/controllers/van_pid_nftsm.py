@@ -21,8 +21,8 @@ from cdr_rt.controllers.kernel import (
     integrate,
     layout,
     limit_direction,
-    njit,
     offset,
+    row_kernel,
     sgn,
     tde,
 )
@@ -71,7 +71,7 @@ S = layout("VanPidNftsmState", *TDE_STATE, "int_s1", "int_sw", "k4hat", "tau_cmd
 O = layout("VanPidNftsmOut", "tau", "e", "ed", "s1", "s1_pid", "k4hat", "u_hat", "ed_singular", "nhat")
 
 
-@njit(cache=True)
+@row_kernel
 def step(p, st, inp, out, T):
     for j in range(inp.shape[0]):
         th1, th2, mu1, mu2 = p[j, P.th1], p[j, P.th2], p[j, P.mu1], p[j, P.mu2]

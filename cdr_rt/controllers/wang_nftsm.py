@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cdr_rt.controllers.base import Controller
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, layout, njit, offset, sig, surface, tde
+from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, layout, offset, row_kernel, sig, surface, tde
 from cdr_rt.controllers.nftsm import lambdas
 from cdr_rt.schema import Vec, in_range, positive, spec
 
@@ -29,7 +29,7 @@ S = layout("WangNftsmState", *TDE_STATE)
 O = layout("WangNftsmOut", "tau", "e", "ed", "s", "nhat")
 
 
-@njit(cache=True)
+@row_kernel
 def step(p, st, inp, out, T):
     for j in range(inp.shape[0]):
         eta1, eta2 = p[j, P.eta1], p[j, P.eta2]
