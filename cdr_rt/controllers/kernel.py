@@ -33,7 +33,7 @@ def row_kernel(f: Any) -> Any:
     """A law's kernel, compiled without reference counting: it allocates nothing, and counting the
     arrays it hands to the shared helpers below would cost more than a row's arithmetic (a batch
     of 2000 rows ~20x slower)."""
-    return njit(cache=True, _nrt=False)(f)
+    return njit(cache=True, _nrt=False)(f)  # type: ignore[call-overload]  # numba: no counting
 
 
 def layout(name: str, *names: str) -> Any:
