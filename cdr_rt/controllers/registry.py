@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from cdr_rt.controllers.base import Controller, params_as_arrays
+from cdr_rt.controllers.base import Controller, Measurement, Reference, params_as_arrays
+from cdr_rt.controllers.kernel import HAVE_NUMBA
 from cdr_rt.estimation import EstimationConfig
 
 REGISTRY: dict[str, type[Controller]] = {}
@@ -72,3 +73,18 @@ def make_default(type_name: str, n_joints: int, period: float, estimation: Estim
     params = {k: (np.broadcast_to(v, (n_joints,)).copy() if isinstance(v, np.ndarray) else v)
               for k, v in params.items()}
     return cls(params, period, estimation, torque_lag=torque_lag)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every registered law's kernel now, not in the first
+    control cycle: a start, an update with and without hold, the bound watchdog."""
+    if not HAVE_NUMBA:
+        return
+    z = np.zeros(2)
+    for cls in REGISTRY.values():
+        c = make_default(cls.name, 2, 0.001, EstimationConfig())     # the defaults are for 2 joints
+        c.reset(Measurement(z, z, z, z), Reference(z, z, z), z)
+        c.update(Measurement(z, z, z, z, True), Reference(z, z, z))
+        c.update(Measurement(z, z, z, z, np.zeros(2, dtype=np.bool_)), Reference(z, z, z))
+        c.gains_out_of_bounds()
+        c.internals_finite()
