@@ -1,13 +1,13 @@
 """The loop's tracking metric judges each sample against the reference at the sample's own instant
-(cdr_rt.rt.loop.ControlLoop._error): an MIT reply carries the state of the previous command's arrival,
-a CiA 402 TPDO the state at its SYNC."""
+(cdr_rt.rt.metrics.Tracking.judge): an MIT reply carries the state of the previous command's arrival,
+a CiA 402 TPDO the state at its SYNC. "After 1 s" is one rule for the loop and the study (settled)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from cdr_rt.rt.loop import _judge
+from cdr_rt.rt.metrics import _judge, settle_cycles, settled
 from cdr_rt.service.launch import launch
 
 from helpers import lockstep_run
@@ -107,3 +107,18 @@ def test_an_mit_reply_is_judged_at_the_previous_commands_arrival(mit_jitter):
         worst_nominal = max(worst_nominal, float(np.abs(e - (ref_q - q)).max()))
     assert worst_own < 1e-9, worst_own                       # the case's reference at the sample's instant
     assert worst_nominal > 1e-4, worst_nominal               # not at the cycle's time (0.6 T at up to 0.55 rad/s)
+
+
+@pytest.mark.parametrize("period", [0.001, 0.0005, 0.002, 0.00125, 0.0003])
+def test_after_1s_is_one_rule_for_the_study_and_the_loop(period):
+    """The study counts from cycle settle_cycles(T) (t = k T from 0), the loop from the sample whose
+    time since the motion's start passes `settled`: the same cycle, whichever way its time is formed
+    (k T, or a difference of two cycles' times that float rounding puts just under 1 s)."""
+    k1 = settle_cycles(period)
+    assert k1 == round(1.0 / period)          # the rule the study used before
+    assert settled(k1 * period, period) and not settled((k1 - 1) * period, period)
+    for k0 in (0, 1, 7, 12345, 10 ** 6 + 3):  # the loop's motion started at cycle k0
+        t0 = k0 * period
+        counted = [k for k in range(k0 + k1 - 3, k0 + k1 + 3) if settled(k * period - t0, period)]
+        assert counted[0] == k0 + k1, (k0, counted)
+

@@ -12,11 +12,19 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
+# The one definition of a telemetry row (the record stage fills it in this order; the recording,
+# its schema, the CSV export and the status read it): per joint, then per cycle.
+JOINT_COLUMNS = ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat")
+# the cycle's timing [s] ("cycle_time" because "cycle" is the cycle's number)
+TIMING_COLUMNS = ("wake", "read", "compute", "write", "cycle_time")
+CYCLE_COLUMNS = (*TIMING_COLUMNS, "fault", "clamped", "foreign")
+
+
 def columns(n: int) -> list[str]:
     cols = ["t", "cycle"]
-    for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat"):
+    for name in JOINT_COLUMNS:
         cols += [f"{name}{j}" for j in range(n)]
-    cols += ["wake", "read", "compute", "write", "cycle_time", "fault", "clamped", "foreign"]
+    cols += list(CYCLE_COLUMNS)
     return cols
 
 

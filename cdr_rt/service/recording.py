@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdr_rt.rt.telemetry import TelemetryDrain
+from cdr_rt.rt.telemetry import JOINT_COLUMNS, TIMING_COLUMNS, TelemetryDrain
 from cdr_rt.study.figures import DEG, K3, K4, figure, name_of, save, scale_after_transient
 
 log = logging.getLogger(__name__)
@@ -58,12 +58,17 @@ def _vec(n: int) -> dict:
     return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
 
 
+def _timing_key(column: str) -> str:
+    """A timing column's key in the state message's "timing" object ("cycle_time" is "cycle" there)."""
+    return "cycle" if column == "cycle_time" else column
+
+
 def state_schema(n: int) -> dict:
-    props = {k: _vec(n) for k in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat")}
+    props = {k: _vec(n) for k in JOINT_COLUMNS}
     props.update({"t": {"type": "number", "description": "loop time [s]"},
                   "cycle": {"type": "integer"},
-                  "timing": {"type": "object", "properties": {k: {"type": "number"} for k in
-                                                              ("wake", "read", "compute", "write", "cycle")}},
+                  "timing": {"type": "object", "properties": {_timing_key(k): {"type": "number"}
+                                                              for k in TIMING_COLUMNS}},
                   "fault": {"type": "boolean"}, "clamped": {"type": "integer"},
                   "foreign": {"type": "integer", "description": "frames on the buses no driver owns (the SYNC, ...)"}})
     return {"title": "cdr_rt.State", "type": "object", "properties": props,
@@ -140,9 +145,9 @@ class Recorder:
         def vec():
             return "[" + ",".join(["%.9g"] * n) + "]"
         parts = ['{"t":%.9g,"cycle":%d']
-        for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat"):
+        for name in JOINT_COLUMNS:
             parts.append(f'"{name}":' + vec())
-        parts.append('"timing":{"wake":%.6g,"read":%.6g,"compute":%.6g,"write":%.6g,"cycle":%.6g}')
+        parts.append('"timing":{' + ",".join(f'"{_timing_key(k)}":%.6g' for k in TIMING_COLUMNS) + '}')
         parts.append('"fault":%s,"clamped":%d,"foreign":%d}')
         return ",".join(parts)
 
@@ -156,10 +161,8 @@ class Recorder:
         if not hasattr(self, "_tpl"):
             self._tpl = self._template()
             n, c = self.n, self._cols
-            vec_cols = [c[f"{name}{j}"] for name in ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat")
-                        for j in range(n)]
-            self._order = [c["t"], c["cycle"]] + vec_cols + [c[k] for k in ("wake", "read", "compute", "write",
-                                                                              "cycle_time")]
+            vec_cols = [c[f"{name}{j}"] for name in JOINT_COLUMNS for j in range(n)]
+            self._order = [c["t"], c["cycle"]] + vec_cols + [c[k] for k in TIMING_COLUMNS]
         c = self._cols
         tpl = self._tpl
         vals = rows[:, self._order]
@@ -203,7 +206,7 @@ class Recorder:
 # ------------------------------------------------------------------ reading back
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-COLUMNS = ("q", "qd", "ref", "e", "tau_cmd", "tau", "s_pid", "gain", "nhat")
+COLUMNS = JOINT_COLUMNS
 
 
 class RecordingError(ValueError):
@@ -271,9 +274,6 @@ def _states_or_fail(path: str | Path) -> tuple[list[dict], list[dict]]:
     return states, events
 
 
-TIMING_COLUMNS = ("wake", "read", "compute", "write", "cycle_time")
-
-
 def as_arrays(states: list[dict]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {"t": np.array([s["t"] for s in states]),
                                   "cycle": np.array([s["cycle"] for s in states])}
@@ -282,8 +282,7 @@ def as_arrays(states: list[dict]) -> dict[str, np.ndarray]:
     # the cycle's timing [s] (TIMING_COLUMNS; "cycle_time" because "cycle" is the cycle's number)
     if states and "timing" in states[0]:
         for k in TIMING_COLUMNS:
-            key = "cycle" if k == "cycle_time" else k
-            out[k] = np.array([s["timing"].get(key, np.nan) for s in states], dtype=float)
+            out[k] = np.array([s["timing"].get(_timing_key(k), np.nan) for s in states], dtype=float)
     return out
 
 

@@ -22,6 +22,7 @@ from cdr_rt.controllers import REGISTRY, Measurement, make_controller
 from cdr_rt.estimation import make_estimator
 from cdr_rt.estimation.predict import LawInputs
 from cdr_rt.reference.trajectory import Trajectory
+from cdr_rt.rt.metrics import settle_cycles
 from sim_bus.plant import Plant  # the study drives the simulator; the loop never imports it
 
 # Signals kept per period when recording (name -> shape per row).
@@ -50,19 +51,29 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
     as the control loop knows its drives'); a smaller value leaves part of it unknown to the law.
     """
     runs = [runs] if isinstance(runs, RunConfig) else list(runs)
+    K = _batch_cycles(runs)
+    plant, qd0 = _plant(runs, seeds)
+    return _StudyLoop(runs, plant, record, torque_lag, command_delay).run(K, qd0, math.radians(diverge_deg))
+
+
+def _batch_cycles(runs: list[RunConfig]) -> int:
+    """The batch's cycle count; a batch shares joints, period, duration and reference."""
     r0 = runs[0]
-    n, T = r0.n_joints, r0.loop.period
     for r in runs[1:]:
-        if r.n_joints != n or r.loop.period != T or r.case.duration != r0.case.duration \
+        if r.n_joints != r0.n_joints or r.loop.period != r0.loop.period or r.case.duration != r0.case.duration \
                 or r.case.reference != r0.case.reference:
             raise ValueError("a batch needs one joint count, period, duration and reference")
-    B = len(runs)
-    K = int(round(r0.case.duration / T))
     missing = sorted({r.robot.name for r in runs if r.robot.plant is None})
     if missing:
         raise ValueError(f"robot {', '.join(missing)} has no plant section: a study simulates the robot, so its "
                          f"robot file needs one (see configs/robots/paper_2dof.yaml)")
-    plant = Plant.from_configs([cast(PlantConfig, r.robot.plant) for r in runs], n, T)   # (checked above)
+    return int(round(r0.case.duration / r0.loop.period))
+
+
+def _plant(runs: list[RunConfig], seeds: Sequence[int] | None) -> tuple[Plant, np.ndarray]:
+    """The batch's plant at its initial state; and the initial joint velocity (B, n) [rad/s]."""
+    n, T = runs[0].n_joints, runs[0].loop.period
+    plant = Plant.from_configs([cast(PlantConfig, r.robot.plant) for r in runs], n, T)   # (checked before)
     plant.set_seeds(list(seeds) if seeds is not None else [r.case.seed for r in runs])
     plant.set_disturbance([r.case.disturbance for r in runs])
     q0 = np.radians([r.case.initial.q_deg for r in runs])
@@ -75,66 +86,88 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
     else:
         phi0 = np.radians(motor)
     plant.reset(q0, qd0, phi0, np.radians([r.case.initial.motor_deg_s for r in runs]))
+    return plant, qd0
 
-    # a sensor delay shifts when a torque shows in the samples: the TDE pairs across it
-    ctrl = make_controller([r.controller for r in runs] if B > 1 else r0.controller, T,
-                           torque_lag=plant.delay + command_delay if torque_lag is None else torque_lag)
-    pending = collections.deque(np.zeros((B, n)) for _ in range(command_delay))
-    traj = Trajectory(r0.case.reference, n, T)
-    mbar = np.broadcast_to(ctrl.p.get("mbar", np.zeros(n)), (B, n))
-    # a torque-driven observer takes the torque as late as the samples show it (as the loop does)
-    est_cfg = dataclasses.replace(r0.controller.estimation,
-                                  torque_delay=r0.controller.estimation.torque_delay + plant.delay + command_delay)
-    diff = make_estimator(est_cfg, T, mbar=mbar if "mbar" in ctrl.p else None)
-    # the law at the instant its torque acts (estimation.predict), as the loop feeds it: the sample
-    # led over the sensor and command delays, the reference (sampled now) over the command delay
-    law = LawInputs((plant.delay + command_delay) * T if est_cfg.predict else 0.0,
-                    ref_lead=command_delay * T if est_cfg.predict else 0.0)
-    gain_name = REGISTRY[r0.controller.type].adaptive_gain
 
-    t = np.arange(K) * T
-    series = {k: np.empty((K, B, n)) for k in SERIES} if record else {}
-    acc = _Metrics(B, n, K, T)
+class _StudyLoop:
+    """The batch's law, estimator and reference around the plant, as the control loop wires them."""
 
-    # A single run works on (n,) arrays: mixed (1, n) x (n,) broadcasting costs ~20 % per numpy call.
-    view = (lambda a: a[0]) if B == 1 else (lambda a: a)
-    q_meas = view(plant.measure())
-    qd0 = view(qd0)
-    diff.reset(q_meas, qd0)
-    ref = traj.sample(0.0)
-    qd, qdd = diff.qd, diff.qdd
-    tau_last = view(np.zeros((B, n)))
-    ctrl.reset(Measurement(q_meas, qd, qdd, tau_last), ref)
-    alive = np.ones(B, dtype=bool)
-    lim = math.radians(diverge_deg)
-    for k in range(K):
-        tk = k * T
-        if k:
-            q_meas = view(plant.measure())
-            qd, qdd = diff.update(q_meas, None, tau_last)
-            ref = traj.sample(tk)
-        q_law, ref_law = law(diff, q_meas, qd, qdd, ref)
-        tau = ctrl.update(Measurement(q_law, qd, qdd, tau_last), ref_law)
-        if not np.isfinite(tau).all():
-            bad = ~np.all(np.isfinite(tau.reshape(B, n)), axis=-1)
-            alive &= ~bad
-            tau = np.where(bad[:, None], 0.0, tau.reshape(B, n))
-        if pending:
-            pending.append(np.reshape(tau, (B, n)))
-            plant.apply(pending.popleft())
-            tau_last = view(plant.actuate(np.reshape(tau, (B, n))))
-        else:
-            plant.apply(tau)
-            tau_last = view(plant.tau).copy()
-        q_true = plant.q
-        e_true = ref.q - q_true
-        internals = ctrl.internals
-        gain = internals.get(gain_name) if gain_name else None
+    def __init__(self, runs: list[RunConfig], plant: Plant, record: bool, torque_lag: int | None,
+                 command_delay: int):
+        r0 = runs[0]
+        self.B, self.n, self.T = len(runs), r0.n_joints, r0.loop.period
+        B, n, T = self.B, self.n, self.T
+        self.plant, self.record, self.controller = plant, record, r0.controller.type
+        # a sensor delay shifts when a torque shows in the samples: the TDE pairs across it
+        self.ctrl = make_controller([r.controller for r in runs] if B > 1 else r0.controller, T,
+                                    torque_lag=plant.delay + command_delay if torque_lag is None else torque_lag)
+        self.pending = collections.deque(np.zeros((B, n)) for _ in range(command_delay))
+        self.traj = Trajectory(r0.case.reference, n, T)
+        self.mbar = np.broadcast_to(self.ctrl.p.get("mbar", np.zeros(n)), (B, n))
+        # a torque-driven observer takes the torque as late as the samples show it (as the loop does)
+        est = r0.controller.estimation
+        est_cfg = dataclasses.replace(est, torque_delay=est.torque_delay + plant.delay + command_delay)
+        self.diff = make_estimator(est_cfg, T, mbar=self.mbar if "mbar" in self.ctrl.p else None)
+        # the law at the instant its torque acts (estimation.predict), as the loop feeds it: the sample
+        # led over the sensor and command delays, the reference (sampled now) over the command delay
+        self.law = LawInputs((plant.delay + command_delay) * T if est_cfg.predict else 0.0,
+                             ref_lead=command_delay * T if est_cfg.predict else 0.0)
+        self.gain_name = REGISTRY[r0.controller.type].adaptive_gain
+        # A single run works on (n,) arrays: mixed (1, n) x (n,) broadcasting costs ~20 % per numpy call.
+        self.view = (lambda a: a[0]) if B == 1 else (lambda a: a)
+
+    def run(self, K: int, qd0: np.ndarray, lim: float) -> StudyResult:
+        B, n, T = self.B, self.n, self.T
+        plant, ctrl, diff, traj, law, view, pending = \
+            self.plant, self.ctrl, self.diff, self.traj, self.law, self.view, self.pending
+        series = {k: np.empty((K, B, n)) for k in SERIES} if self.record else {}
+        acc = _Metrics(B, n, K, T)
+        q_meas = view(plant.measure())
+        diff.reset(q_meas, view(qd0))
+        ref = traj.sample(0.0)
+        qd, qdd = diff.qd, diff.qdd
+        tau_last = view(np.zeros((B, n)))
+        ctrl.reset(Measurement(q_meas, qd, qdd, tau_last), ref)
+        alive = np.ones(B, dtype=bool)
+        for k in range(K):
+            if k:
+                q_meas = view(plant.measure())
+                qd, qdd = diff.update(q_meas, None, tau_last)
+                ref = traj.sample(k * T)
+            q_law, ref_law = law(diff, q_meas, qd, qdd, ref)
+            tau = ctrl.update(Measurement(q_law, qd, qdd, tau_last), ref_law)
+            if not np.isfinite(tau).all():
+                bad = ~np.all(np.isfinite(tau.reshape(B, n)), axis=-1)
+                alive &= ~bad
+                tau = np.where(bad[:, None], 0.0, tau.reshape(B, n))
+            if pending:
+                pending.append(np.reshape(tau, (B, n)))
+                plant.apply(pending.popleft())
+                tau_last = view(plant.actuate(np.reshape(tau, (B, n))))
+            else:
+                plant.apply(tau)
+                tau_last = view(plant.tau).copy()
+            e_true = ref.q - plant.q
+            self._account(k, acc, series, ref, e_true, tau_last)
+            plant.advance()
+            if np.isfinite(plant.x).all() and np.abs(e_true).max() <= lim:
+                continue
+            if not self._diverged(e_true, lim, alive):
+                acc.truncate(k + 1)
+                break
+        return StudyResult(np.arange(K) * T, acc.finish(alive), series, self.controller, self.gain_name)
+
+    def _account(self, k: int, acc: _Metrics, series: dict[str, np.ndarray], ref, e_true: np.ndarray,
+                 tau_last: np.ndarray) -> None:
+        """The step's metrics, and its row of the series where recording."""
+        plant = self.plant
+        internals = self.ctrl.internals
+        gain = internals.get(self.gain_name) if self.gain_name else None
         acc.add(k, e_true, tau_last, gain, internals.get("u_hat"))
-        n_true = plant.lumped_n(mbar) if (record or "nhat" in internals) else None
-        if record:
+        n_true = plant.lumped_n(self.mbar) if (self.record or "nhat" in internals) else None
+        if self.record:
             s = series
-            s["q"][k], s["qd"][k] = q_true, plant.qd
+            s["q"][k], s["qd"][k] = plant.q, plant.qd
             s["ref"][k], s["dref"][k] = ref.q, ref.dq
             s["e"][k], s["tau"][k] = e_true, tau_last
             s["nhat"][k] = internals.get("nhat", np.nan)
@@ -145,25 +178,25 @@ def simulate(runs: RunConfig | Sequence[RunConfig], record: bool = True, seeds: 
             s["ed_singular"][k] = internals.get("ed_singular", np.nan)
         if "nhat" in internals:
             acc.add_nerr(n_true - internals["nhat"])
-        plant.advance()
-        if np.isfinite(plant.x).all() and np.abs(e_true).max() <= lim:
-            continue
+
+    def _diverged(self, e_true: np.ndarray, lim: float, alive: np.ndarray) -> bool:
+        """Rows that left the finite or the error bound stop counting; False when none is left."""
+        plant = self.plant
         big = np.any(~np.isfinite(plant.x), axis=1) | np.any(np.abs(e_true) > lim, axis=1)
         alive &= ~big
         if not np.any(alive):
-            acc.truncate(k + 1)
-            break
+            return False
         if np.any(big):
             # Keep diverged rows finite so they cannot poison the batch's arithmetic.
             plant.x[big] = np.nan_to_num(plant.x[big], nan=0.0, posinf=0.0, neginf=0.0)
-    return StudyResult(t, acc.finish(alive), series, r0.controller.type, gain_name)
+        return True
 
 
 class _Metrics:
     """Streaming metrics, so batched sweeps need no time series in memory."""
 
     def __init__(self, B: int, n: int, K: int, T: float):
-        self.k1 = int(round(1.0 / T))
+        self.k1 = settle_cycles(T)
         self.sum2 = np.zeros((B, n))
         self.sum2_after = np.zeros((B, n))
         self.maxe = np.zeros((B, n))
