@@ -101,9 +101,9 @@ class Schedule:
         anchored read_offset after that phase, as after a SYNC: each read then finds the newest
         sample a fixed fraction of a period old. Unanchored (a host-timed schedule at an arbitrary
         phase), the deadline can sit on the drive's timer, and the wake's jitter decides from cycle
-        to cycle whether this period's sample or the last one's is read (docs/architecture.md).
+        to cycle whether this period's sample or the last one's is read (measured: docs/realtime.md).
         The drive's crystal is not the host's: its phase drifts, which the bounded read wait and the
-        SYNC-count realignment absorb without re-anchoring (tests/test_timing_emulation.py)."""
+        SYNC-count realignment absorb without re-anchoring (docs/realtime.md, tests/test_timing_emulation.py)."""
         remote = {id(io) for io in self.remote_sync}
         found = next(((io, d) for io in self.buses.values() for d in io.drivers
                       if d.feedback_on_drive_timer or id(io) in remote), None)
