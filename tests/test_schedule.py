@@ -48,6 +48,7 @@ def test_a_host_timed_cycle_is_due_at_its_deadline():
     s.wait(rec)
     assert rec.deadline == pytest.approx(10.0 + 3 * cfg.period) and rec.t == pytest.approx(3 * cfg.period)
     assert s.t_clock(rec) == rec.deadline and s.name == "loop" and s.anchors == 1
+    assert not s.aligns and not s.feedback_due
 
 
 def test_a_cycle_anchored_on_a_sync_has_its_time_at_the_sync_not_the_wake():
@@ -68,7 +69,9 @@ def test_a_read_past_the_next_sync_makes_the_cycle_that_syncs(align):
     rec = CycleRecord(2, cfg.period)
     s.wait(rec)
     k, deadline = rec.k, rec.deadline
-    s.realign(rec, Ahead(2))
+    assert s.aligns is align and s.feedback_due
+    if s.aligns:
+        s.realign(rec, Ahead(2))
     if align:
         assert rec.k == k + 2 and rec.deadline == pytest.approx(deadline + 2 * cfg.period)
         assert stats.skipped == 2 and stats.overruns == 1

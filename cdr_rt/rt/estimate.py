@@ -12,6 +12,10 @@ What the wall clock does to samples is handled here, in one place, with each sam
   estimators do that themselves (cdr_rt.estimation), this stage only tells the law.
 - Either way the newest acceleration does not belong to a torque the TDE could pair it with:
   `hold` tells the law to keep its last Nhat (eq 18) for this cycle.
+
+Ports (of the CycleRecord): `update` reads q_raw, stamp, fresh, q_motor and the torque sent last;
+writes q, qd, qdd, dt, hold, finite. `law_inputs` reads q, qd, qdd, ref, dt, stamp and returns
+the law's (q, reference) at the instant its torque acts.
 """
 
 from __future__ import annotations

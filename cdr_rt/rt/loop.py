@@ -432,11 +432,12 @@ class ControlLoop:
     def cycle(self) -> None:
         if self._calls:
             self._serve_calls()
-        rec = self.rec
-        self.scheduler.wait(rec)                                   # schedule
+        rec, sched = self.rec, self.scheduler
+        sched.wait(rec)                                            # schedule
         t_read = self.recorder.started()
-        self.reader.read(rec, wait=self.scheduler.feedback_due and self.safety.fault is None)   # read
-        self.scheduler.realign(rec, self.reader)
+        self.reader.read(rec, wait=sched.feedback_due and self.safety.fault is None)   # read
+        if sched.aligns:
+            sched.realign(rec, self.reader)
         self.supervisor.check(rec)                                 # supervise
         t_est = time.perf_counter()
         self.estimate.update(rec, self.writer.tau)                 # estimate
@@ -555,4 +556,4 @@ class ControlLoop:
         return loop_status(self)
 
 
-__all__ = ["ControlLoop", "LoopState", "RateLimitedLog"]
+__all__ = ["ControlLoop", "LoopState"]

@@ -5,6 +5,9 @@ reports, the motor encoder where the drive reports one besides the position) and
 freshness; what to do about a bus, a drive or a frame that went wrong is
 the safety stage's call. Every read of a bus goes through drivers.bus_io.BusIO, which turns a
 failing bus into a flag instead of an exception.
+
+Ports (of the CycleRecord): reads k, t, deadline (the wait's bound); writes q_raw, stamp,
+tau_meas, q_motor, fresh, stale. `sync_ahead` reads fresh, stamp, k.
 """
 
 from __future__ import annotations

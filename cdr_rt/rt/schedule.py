@@ -46,6 +46,12 @@ class Schedule:
         self.stamp_offset_of: Callable[[], float] | None = getattr(clock, "stamp_offset", None)
         self.stamp_offset = 0.0
         self.anchors = 0                        # begins so far (the loop's clock starts at the first)
+        # Whether a read may wait (bounded) for feedback just about due: read_offset after a SYNC,
+        # or a drive's own timer whose phase may sit at the deadline (without a wait every other cycle
+        # would find nothing fresh and the next one two samples). A reply to last cycle's command
+        # (MIT) that is not there now will not be there in a fraction of a period. Set at each anchor.
+        self.feedback_due = self.drive_timed
+        self.aligns = False                     # whether a read may find a later SYNC's samples (realign)
         self.wait = self.pacer.wait             # the wait stage: writes the record's k, t and wake timing
         self.resume = self.pacer.resume         # continue at cycle k from now (after a blocking call)
 
@@ -55,14 +61,6 @@ class Schedule:
         if not self.pacer.synced:
             return "loop"
         return "periodic" if self.sync_start is not None or self.remote_sync else "drive timer"
-
-    @property
-    def feedback_due(self) -> bool:
-        """Whether a read may wait (bounded) for feedback just about due: read_offset after a SYNC,
-        or a drive's own timer whose phase may sit at the deadline (without a wait every other cycle
-        would find nothing fresh and the next one two samples). A reply to last cycle's command
-        (MIT) that is not there now will not be there in a fraction of a period."""
-        return self.pacer.synced or self.drive_timed
 
     def start_sync(self) -> None:
         """The SYNC producer (loop.sync: periodic), independent of the control thread; its first SYNC
@@ -92,6 +90,8 @@ class Schedule:
         """Schedule cycle k at now, or read_offset after the first SYNC (of `start`'s grid) after now."""
         self.pacer.anchor(now, start, k)
         self.anchors += 1
+        self.feedback_due = self.pacer.synced or self.drive_timed
+        self.aligns = self.sync_align and self.pacer.synced
 
     def feedback_phase(self) -> float | None:
         """Feedback on a timer the loop neither runs nor knows (ODrive's encoder estimates on the
@@ -133,11 +133,11 @@ class Schedule:
         return phase
 
     def realign(self, rec: CycleRecord, reader: Reader) -> None:
-        """A read that found the samples of a later SYNC makes this cycle that SYNC's."""
-        if self.sync_align and self.pacer.synced:
-            ahead = reader.sync_ahead(rec, self.T)
-            if ahead:
-                self.pacer.realign(rec, ahead)
+        """A read that found the samples of a later SYNC makes this cycle that SYNC's (where the
+        schedule `aligns`: the loop calls this only then)."""
+        ahead = reader.sync_ahead(rec, self.T)
+        if ahead:
+            self.pacer.realign(rec, ahead)
 
     def t_clock(self, rec: CycleRecord) -> float:
         """The loop clock's instant of the cycle's time rec.t (at which the reference is sampled):
