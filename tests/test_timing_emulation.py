@@ -261,7 +261,7 @@ def test_a_drive_timers_feedback_anchors_the_schedule_after_it():
     cycle whether this period's estimate is read or the last one's, and about half the cycles are
     extrapolated. Anchored read_offset after the timer's phase (the default), every cycle reads
     its own estimate and the RMS is the clean run's. The phase is the earliest arrival
-    (ControlLoop._feedback_phase), so a deadline on the timer is one 50 us after it (read_offset
+    (Schedule.feedback_phase, cdr_rt.rt.schedule), so a deadline on the timer is one 50 us after it (read_offset
     0.05), in the middle of the estimates' 0-0.1 ms in transit."""
     on_timer, _ = _rms_after_1s_on("odrive", 5.0, **{"loop.timing": STRADDLE, "loop.read_offset": 0.05,
                                                      "loop.read_wait": 0.0})
