@@ -14,9 +14,9 @@ import pytest
 
 from cdr_rt.config import LoopConfig
 from cdr_rt.rt import safety as S
-from cdr_rt.rt.write import RateLimitedLog
 from cdr_rt.rt.reactions import Hold
 from cdr_rt.rt.timing import Histogram, apply_rt_settings, restore_rt_settings
+from cdr_rt.rt.write import RateLimitedLog
 from cdr_rt.service.launch import launch
 from cdr_rt.study.margin import study_equivalent
 from drivers import cia402 as C
