@@ -1,7 +1,9 @@
 """The per-cycle record: everything one cycle knows, passed from stage to stage.
 
 Preallocated once per loop and overwritten every cycle, so no stage allocates to hand its
-result to the next: wait -> read -> estimate -> control -> safety -> write -> record.
+result to the next: schedule -> read -> supervise -> estimate -> reference -> control (the
+slot) -> safety -> write -> record (cdr_rt.rt.loop.ControlLoop.cycle). Each stage's docstring
+lists the fields it reads and writes (its ports).
 """
 
 from __future__ import annotations
