@@ -448,7 +448,7 @@ class SetpointCommands:
         clamped = [self.names[i] for i in range(len(q)) if mask[i] and not lim.q_min[i] <= q[i] <= lim.q_max[i]]
         src = self.setpoints
         what = "setpoint " + ", ".join(f"{self.names[i]}={math.degrees(q[i]):.3f}" for i in range(len(q)) if mask[i])
-        if src is None or loop.traj is not src:
+        if src is None or loop.reference.traj is not src:
             src = SetpointSource(lim, loop.T, self.run.setpoints.timeout_s)
             src.push(q, mask, dq, ddq)
             # joints not named keep the present reference: the source starts its target there
