@@ -8,7 +8,7 @@ session closes). `SocketcandCyclicTask` is that job, on a TCP session of its own
 bus: the frames then go out on the server's clock, wherever the control process is.
 
 Its phase is not known to this side (the server's timer starts when the command arrives): the loop
-anchors its schedule on the drives' feedback instead (ControlLoop._feedback_phase).
+anchors its schedule on the drives' feedback instead (cdr_rt.rt.schedule.Schedule.feedback_phase).
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ def test_a_continuous_joint_says_so(tmp_path, capsys):
                                                   "continuous: true"))
     assert main(["check", str(p)]) == 0
     robot = load_section("robot", p)
-    safety = Safety(robot.joints, type("Cfg", (), {"torque_fault_ratio": 3.0})(), 0.001, fast=False)
+    safety = Safety(robot.joints, type("Cfg", (), {"torque_fault_ratio": 3.0})(), 0.001)
     assert safety.q_min[3] == -float("inf") and safety.q_max[3] == float("inf")
     p, lines = _edited(tmp_path, WRIST, WRIST.replace("position_min_deg: -180", "continuous: true"))
     code, errs = _check(capsys, p)

@@ -20,11 +20,11 @@ from pathlib import Path
 import pytest
 import yaml
 
+from cdr_rt.protocols import PROTOCOLS
 from cdr_rt.service.daemon import request
 
 from helpers import CONFIGS, ROOT
 
-ROBOTS = {"cia402": "paper_2dof", "mit": "paper_2dof_mit", "odrive": "paper_2dof_odrive"}
 TARGET = {"shoulder": 30.0, "elbow": -20.0}
 
 
@@ -47,7 +47,7 @@ def _wait(pred, timeout: float, what: str, proc: subprocess.Popen | None = None)
 
 
 def _files(tmp: Path, protocol: str, port: int) -> tuple[Path, Path]:
-    robot = yaml.safe_load((CONFIGS / "robots" / f"{ROBOTS[protocol]}.yaml").read_text())
+    robot = yaml.safe_load(PROTOCOLS[protocol].robot_file().read_text())
     if protocol == "mit":              # a drive-side deadline, so that the killed daemon's arm stops
         for j in robot["joints"]:
             j["driver"]["mit"]["firmware_timeout"] = 0.1

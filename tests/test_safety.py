@@ -104,13 +104,12 @@ def test_feedback_faults_make_hold_escalate_to_disable():
     assert isinstance(reaction_for("hold", S.TRACKING_ERROR, False), Disable)   # non-finite feedback
 
 
-def _guarded_run(launched, fast: bool) -> tuple[np.ndarray, dict, int, tuple]:
-    """3000 lockstep cycles with limits that bind, then a corrupted state."""
+def test_limits_that_bind_clamp_count_and_a_corrupted_law_faults(launched):
+    """3000 lockstep cycles with limits that bind (a torque clamp on the shoulder, a rate limit on the
+    elbow, a soft limit the shoulder's reference runs into: case 1 rises to 40 deg), then a corrupted
+    law state: clamped torques within the limits, every clamp counted, and the law's fault."""
     L = launched("cia402")
     s = L.loop.safety
-    s.fast = fast
-    # a torque clamp on the shoulder, a rate limit on the elbow and a soft limit the shoulder's
-    # reference runs into (case 1 rises to 40 deg)
     s.tau_max[0] = 25.0
     s.dtau_max[1], s._rate_limits = 0.3, True
     s.soft_max[0], s.q_max[0] = np.radians(30.0), np.radians(35.0)
@@ -121,35 +120,25 @@ def _guarded_run(launched, fast: bool) -> tuple[np.ndarray, dict, int, tuple]:
         L.loop.cycle()
         taus.append(L.loop.rec.tau.copy())
     assert s.fault is None
-    counters, total = s.counters(), s.clamped_total
-    L.loop.ctrl.int_s = np.array([np.nan, 0.0])   # as if a bug had corrupted the law's state
+    taus = np.array(taus)
+    assert np.abs(taus[:, 0]).max() <= 25.0 and np.abs(np.diff(taus[:, 1])).max() <= 0.3 + 1e-12
+    c = s.counters()
+    assert c["torque_clamped"][0] > 0 and c["torque_rate_limited"][1] > 0 and c["reference_clamped"][0] > 0, c
+    L.loop.slot.ctrl.int_s = np.array([np.nan, 0.0])   # as if a bug had corrupted the law's state
     L.loop.cycle()
-    f = s.fault
-    assert f is not None
+    assert s.fault is not None and s.fault.cause == "nonfinite_internal"
     L.loop.stop()
     L.close()
-    return np.array(taus), counters, total, (f.cause, f.detail, f.cycle)
 
 
-def test_the_pretest_and_the_stages_clamp_count_and_fault_alike(launched):
-    """Safety.state_ok / .torque_ok (the loop's common case) and the stages that clamp and
-    diagnose give the same torque every cycle, the same counters, and the same fault."""
-    fast, slow = _guarded_run(launched, True), _guarded_run(launched, False)
-    assert np.array_equal(fast[0], slow[0])
-    c = fast[1]
-    assert c["torque_clamped"][0] > 0 and c["torque_rate_limited"][1] > 0 and c["reference_clamped"][0] > 0, c
-    assert fast[1:] == slow[1:] and fast[3][0] == "nonfinite_internal"
-
-
-def test_the_torque_pretest_leaves_a_gain_out_of_bounds_to_the_diagnosis(run, safety):
+def test_a_gain_out_of_bounds_is_diagnosed_by_name_and_value(run, safety):
     ctrl = make_controller(run.controller, T)
     z = np.zeros(2)
     ctrl.reset(Measurement(z, z, z, z), Reference(z, z, z), z)
-    tau = ctrl.update(Measurement(z, z, z, z, np.zeros(2, dtype=bool)), Reference(z, z, z))
-    assert safety.torque_ok(ctrl, tau) is not None
+    ctrl.update(Measurement(z, z, z, z, np.zeros(2, dtype=bool)), Reference(z, z, z))
+    safety.check_controller(ctrl, 6, 0.006)
+    assert safety.fault is None
     ctrl.k3hat = np.array([1e3, 1.0])
-    last = safety.last_tau.copy()
-    assert safety.torque_ok(ctrl, tau) is None and np.array_equal(safety.last_tau, last)   # nothing changed
     safety.check_controller(ctrl, 7, 0.007)
     assert safety.fault is not None and safety.fault.cause == S.GAIN_BOUNDS
     assert safety.fault.detail == "pid_nftsm.k3hat = [1000.    1.] outside its configured bounds"

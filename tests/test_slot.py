@@ -22,7 +22,7 @@ T, N = 0.001, 2
 @pytest.fixture
 def slot_and_record():
     cfg = controller_cfg("pid_nftsm")
-    slot = ControllerSlot(cfg, T, N, torque_lag=0, lean_path=False)
+    slot = ControllerSlot(cfg, T, torque_lag=0)
     rec = CycleRecord(N, T)
     rec.q[:], rec.qd[:] = (0.1, -0.2), (0.3, 0.0)
     rec.ref.q[:] = (0.12, -0.18)
@@ -58,7 +58,7 @@ def test_a_swap_applies_once_and_starts_bumplessly(slot_and_record):
     out = slot.control(rec, rec.q, rec.ref, tau)
     assert out is rec.tau_cmd
     assert np.abs(out - tau).max() < 0.05, out
-    fresh = ControllerSlot(controller_cfg("pid"), T, N, 0, False)
+    fresh = ControllerSlot(controller_cfg("pid"), T, 0)
     fresh.ctrl.reset(Measurement(rec.q, rec.qd, rec.qdd, np.zeros(N)), rec.ref, np.zeros(N))
     cold = fresh.ctrl.update(Measurement(rec.q, rec.qd, rec.qdd, np.zeros(N), rec.hold), rec.ref)
     assert np.abs(cold - tau).max() > np.abs(out - tau).max()

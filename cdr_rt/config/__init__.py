@@ -344,8 +344,9 @@ class LoopConfig:
                                   doc="sys.setswitchinterval while running [s]: bounds how long another thread can "
                                       "hold the GIL")
     timing: TimingConfig = spec(TimingConfig(), doc="lockstep only: emulate the wall clock's late wakes and stalls")
-    lean: bool = spec(True, doc="run the control law as one compiled call per cycle (needs numba, the 'sim' extra; "
-                                "without it the numpy path runs, slower)")
+    lean: bool = spec(True, doc="ignored, kept so that run files that set it still load: every control law is "
+                                "its compiled kernel (numba, the 'sim' extra; without it the same kernel runs as "
+                                "plain Python)")
 
 
 @dataclass(frozen=True)

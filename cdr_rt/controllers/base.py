@@ -191,20 +191,10 @@ class Controller:
         return [name for g, name in enumerate(self.gain_bounds)
                 if ((st[:, cols[g]] < lo[g]) | (st[:, cols[g]] > hi[g])).any()]
 
-    # the kernel's arrays, for the safety stage's compiled guards
-    @property
-    def kernel_out(self) -> np.ndarray:
-        """The kernel's output rows: torque, then the internals (rows, len(O))."""
-        return self._out
-
     @property
     def kernel_state(self) -> np.ndarray:
+        """The kernel's state rows (rows, len(S))."""
         return self._st
-
-    @property
-    def gain_guard(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(state columns of the adaptive gains, lower bounds, upper bounds (gains, rows))."""
-        return self._bounds
 
     # ------------------------------------------------------------- the row arrays
     def param(self, name: str) -> Any:

@@ -17,20 +17,17 @@ import numpy as np
 
 from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, layout, row_kernel, tde
 from cdr_rt.estimation import FilterConfig
+from cdr_rt.estimation.filters import lowpass_coeffs
 
 
 def lowpass_coefficients(cfg: FilterConfig, period: float) -> dict[str, float]:
-    """The Nhat filter's coefficients: order 1 exact pole (alpha); order 2 the bilinear transform
-    with frequency prewarping, so the cutoff is where configured (b0, b1, b2, a1, a2)."""
-    if cfg.order == 1:
-        return {"falpha": 1.0 - math.exp(-2.0 * math.pi * cfg.cutoff_hz * period)}
-    if cfg.order == 2:
-        wc = 2.0 / period * math.tan(math.pi * cfg.cutoff_hz * period)
-        k = 2.0 / period
-        z = cfg.damping
-        a0 = k * k + 2 * z * wc * k + wc * wc
-        return {"fb0": wc * wc / a0, "fb1": 2 * wc * wc / a0, "fb2": wc * wc / a0,
-                "fa1": (2 * wc * wc - 2 * k * k) / a0, "fa2": (k * k - 2 * z * wc * k + wc * wc) / a0}
+    """The Nhat filter's coefficients by parameter column (estimation.filters.lowpass_coeffs: order 1
+    exact pole, order 2 the bilinear transform with frequency prewarping)."""
+    order, alpha, b0, b1, b2, a1, a2 = lowpass_coeffs(cfg, period)
+    if order == 1.0:
+        return {"falpha": alpha}
+    if order == 2.0:
+        return {"fb0": b0, "fb1": b1, "fb2": b2, "fa1": a1, "fa2": a2}
     return {}
 
 

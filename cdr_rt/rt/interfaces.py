@@ -11,8 +11,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any, Protocol
 
-import numpy as np
-
 if TYPE_CHECKING:
     from cdr_rt.controllers import Reference
     from cdr_rt.rt.record import CycleRecord
@@ -58,9 +56,3 @@ class Monitor(Protocol):
     def reset(self) -> None:
         """At a start and at every reset: the cycle counter goes on across them, so a monitor
         with a window over past cycles is told to start it afresh."""
-
-
-class TelemetrySink(Protocol):
-    """A consumer of the telemetry drain thread (the recording, the live view)."""
-
-    def rows(self, rows: np.ndarray) -> Any: ...

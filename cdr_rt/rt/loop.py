@@ -34,7 +34,6 @@ import numpy as np
 
 from cdr_rt.config import ControllerConfig, RunConfig
 from cdr_rt.controllers import Controller
-from cdr_rt.controllers.lean import LeanController
 from cdr_rt.rt.blackbox import BlackBox
 from cdr_rt.rt.estimate import EstimateStage
 from cdr_rt.rt.interfaces import Clock, Monitor, ReferenceSource, Session
@@ -86,7 +85,7 @@ class ControlLoop:
         self.run_cfg, self.buses, self.drivers, self.clock, self.session = run, buses, drivers, clock, session
         lc = run.loop
         self.T, self.n = lc.period, run.n_joints
-        self.safety = Safety(run.robot.joints, run.safety, self.T, fast=lc.lean)
+        self.safety = Safety(run.robot.joints, run.safety, self.T)
         stats = LoopStats()
         self.rec = CycleRecord(self.n, self.T)
         self.scheduler = Schedule(lc, buses, drivers, clock, stats)
@@ -95,7 +94,7 @@ class ControlLoop:
         # Drives whose sample is one period old when read (the SYNC / command that applies the
         # torque samples the encoder) show a torque one call later: the TDE pairs across it.
         lag = max((d.feedback_delay for d in drivers), default=0)
-        self.slot = ControllerSlot(run.controller, self.T, self.n, lag, lc.lean)
+        self.slot = ControllerSlot(run.controller, self.T, lag)
         self.estimate = EstimateStage(run.controller.estimation, self.T, self.n, self.slot.mbar, torque_lag=lag,
                                       acts_at_sync=lc.sync == "periodic" and any(d.needs_sync for d in drivers))
         self.reference = ReferenceStage(run, self._event)
@@ -166,11 +165,11 @@ class ControlLoop:
         return self.estimate.extrapolated
 
     @property
-    def ctrl(self) -> Controller | LeanController:
+    def ctrl(self) -> Controller:
         return self.slot.ctrl
 
     @ctrl.setter
-    def ctrl(self, ctrl: Controller | LeanController) -> None:
+    def ctrl(self, ctrl: Controller) -> None:
         self.slot.ctrl = ctrl
 
     @property
@@ -449,19 +448,16 @@ class ControlLoop:
 
     def _control(self, rec: CycleRecord) -> np.ndarray | None:
         """The reference (checked against the state), the law's torque (checked and limited), or,
-        with a fault latched, the safe state's. The safety stage's common case (all within limits)
-        is one compiled test on each side of the law (Safety.state_ok, .torque_ok); anything else
-        takes the stages that clamp and diagnose."""
+        with a fault latched, the safe state's. Each safety check is one compiled verdict; only a
+        hit is diagnosed into a Fault."""
         safety = self.safety
-        fast = safety.fast
         tau: np.ndarray | None = None
         if safety.fault is None:
             if self.inbox.pending:
                 self._apply(rec, REFERENCE_REQUESTS)
             ref = self.reference.sample(rec)
-            if not (fast and safety.state_ok(rec.q, rec.qd, ref)):
-                ref = safety.clamp_reference(ref)
-                safety.check_state(rec.q, rec.qd, ref, rec.k, rec.t)
+            ref = safety.clamp_reference(ref)
+            safety.check_state(rec.q, rec.qd, ref, rec.k, rec.t)
             rec.ref = ref
         if safety.fault is None:
             if self.inbox.pending:
@@ -471,10 +467,8 @@ class ControlLoop:
             q_law, ref_law = self.estimate.law_inputs(rec, self.clock.now() + off, sched.t_clock(rec) + off)
             ctrl = self.slot.ctrl
             tau_cmd = self.slot.control(rec, q_law, ref_law, self.writer.tau)
-            tau = safety.torque_ok(ctrl, tau_cmd) if fast and type(ctrl) is LeanController else None
-            if tau is None:
-                safety.check_controller(ctrl, rec.k, rec.t)
-                tau = safety.limit_torque(tau_cmd, rec.k, rec.t)
+            safety.check_controller(ctrl, rec.k, rec.t)
+            tau = safety.limit_torque(tau_cmd, rec.k, rec.t)
         if safety.fault is not None:
             if self.inbox.pending:               # nothing asked before the fault is applied after it
                 self.inbox.drop_all(f"the loop faulted ({safety.fault.cause})")

@@ -60,7 +60,7 @@ class Fault:
 
 
 class Safety:
-    def __init__(self, joints: Sequence, cfg, period: float, fast: bool = True):
+    def __init__(self, joints: Sequence, cfg, period: float):
         self.names = [j.name for j in joints]
         lim = [j.limits for j in joints]
         self.tau_max = np.array([l.torque for l in lim])
@@ -83,8 +83,6 @@ class Safety:
         self.ref_clamped = np.zeros(len(joints), dtype=np.int64)
         self.last_tau = np.zeros(len(joints))
         self.faults_seen: list[Fault] = []
-        # state_ok before the stages that clamp and diagnose (cdr_rt.rt.loop); the same checks either way
-        self.fast = fast
         self._tau_out = np.zeros(len(joints))
         self._counts = np.zeros((2, len(joints)), dtype=np.int64)
         if HAVE_NUMBA:
@@ -93,7 +91,6 @@ class Safety:
     def _warm(self) -> None:
         """Compile (or load from numba's cache) the checks now, not in the first control cycle."""
         z = np.zeros(len(self.names))
-        self.state_ok(z, z, Reference(z, z, z))
         _ref_inside(z, self.soft_min, self.soft_max)
         _state_code(z, z, z, self.q_min, self.q_max, self.qd_max, self.e_max)
         _limit(z, self.tau_fault, self.tau_max, self.dtau_max, False, z.copy(), z.copy(), self._counts.copy())
@@ -122,20 +119,6 @@ class Safety:
             self.ref_clamped += hit
             return Reference(q, np.where(hit, 0.0, ref.dq), np.where(hit, 0.0, ref.ddq))
         return ref
-
-    def state_ok(self, q: np.ndarray, qd: np.ndarray, ref: Reference) -> bool:
-        """The common case of clamp_reference + check_state in one compiled test: the reference
-        inside the soft limits, the state inside the hard ones. False: run those two (they clamp,
-        count and diagnose); nothing is changed here either way."""
-        return _state_ok(q, qd, ref.q, self.soft_min, self.soft_max, self.q_min, self.q_max, self.qd_max,
-                         self.e_max)
-
-    def torque_ok(self, ctrl: Controller, tau: np.ndarray) -> np.ndarray | None:
-        """check_controller + limit_torque where neither finds a fault (the same checks). None:
-        run those two instead (nothing was changed, so they find and diagnose the same thing)."""
-        if ctrl.gains_out_of_bounds() or not ctrl.internals_finite():
-            return None
-        return self._limited(tau)
 
     def check_state(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> None:
         if self.fault is not None:
@@ -270,11 +253,6 @@ def _ref_inside(rq, soft_min, soft_max):
         if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
             return False
     return True
-
-
-@njit(cache=True)
-def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
-    return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
 
 
 @njit(cache=True)

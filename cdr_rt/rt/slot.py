@@ -16,7 +16,6 @@ import numpy as np
 
 from cdr_rt.config import ControllerConfig
 from cdr_rt.controllers import REGISTRY, Controller, Measurement, make_controller
-from cdr_rt.controllers.lean import LeanController, lean
 from cdr_rt.rt.estimate import EstimateStage
 from cdr_rt.rt.record import CycleRecord
 from cdr_rt.rt.requests import Request
@@ -27,20 +26,17 @@ log = logging.getLogger("cdr_rt.rt.loop")
 class ControllerSlot:
     """Owns the running controller and its configuration; counts swaps."""
 
-    def __init__(self, cfg: ControllerConfig, period: float, n: int, torque_lag: int, lean_path: bool):
+    def __init__(self, cfg: ControllerConfig, period: float, torque_lag: int):
         self.T = period
-        self.n = n
         self.torque_lag = torque_lag
-        self.lean_path = lean_path
         self.cfg = cfg
-        self.ctrl: Controller | LeanController = self.make(cfg)
+        self.ctrl: Controller = self.make(cfg)
         self.swaps = 0
         self.swap_cycle: int | None = None
 
-    def make(self, cfg: ControllerConfig) -> Controller | LeanController:
-        """The controller for cfg, on the lean path (one compiled call per cycle) where it has one."""
-        ctrl = make_controller(cfg, self.T, torque_lag=self.torque_lag)
-        return lean(ctrl, self.n) if self.lean_path else ctrl
+    def make(self, cfg: ControllerConfig) -> Controller:
+        """The controller for cfg (its update is one compiled call)."""
+        return make_controller(cfg, self.T, torque_lag=self.torque_lag)
 
     @property
     def mbar(self) -> np.ndarray | None:
@@ -61,7 +57,7 @@ class ControllerSlot:
         ctrl = self.make(cfg)
         return Request("swap", lambda rec: self.swap(rec, cfg, ctrl, estimate, tau), what or f"swap to {cfg.type}")
 
-    def swap(self, rec: CycleRecord, cfg: ControllerConfig, ctrl: Controller | LeanController,
+    def swap(self, rec: CycleRecord, cfg: ControllerConfig, ctrl: Controller,
              estimate: EstimateStage, tau: np.ndarray) -> dict:
         if cfg.estimation != self.cfg.estimation:
             estimate.rebuild(cfg.estimation, ctrl.p.get("mbar"), rec)

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, cast
 import can
 
 from cdr_rt.config import RunConfig
-from cdr_rt.controllers.lean import HAVE_NUMBA
-from cdr_rt.controllers.lean import warm_up as lean_warm_up
+from cdr_rt.controllers.kernel import HAVE_NUMBA
+from cdr_rt.controllers.registry import warm_up as warm_up_laws
 from cdr_rt.rt.loop import ControlLoop
 from cdr_rt.rt.supervision import make_monitors
 from cdr_rt.rt.timing import WallClock
@@ -152,13 +152,12 @@ def make_clock(run: RunConfig, buses: dict[str, can.BusABC]) -> LockstepClock | 
 
 
 def warm_up_law(run: RunConfig) -> None:
-    if not run.loop.lean:
-        return
+    """Compile (or load from numba's cache) the laws' kernels now, not in the first cycle."""
     if HAVE_NUMBA:
-        lean_warm_up()           # compile or load the kernels now, not in the first cycle
+        warm_up_laws()
     else:
-        log.warning("numba is not installed: the control law runs on the numpy path, several times slower "
-                    "per cycle (install the 'sim' extra for the lean path)")
+        log.warning("numba is not installed: the control laws run as plain Python (~20 us per update); "
+                    "install the 'sim' extra")
 
 
 def injectors(run: RunConfig, sims: list) -> list:

@@ -29,7 +29,6 @@ import numpy as np
 
 from cdr_rt.config import load_run, load_section
 from cdr_rt.controllers import Measurement, Reference, make_controller
-from cdr_rt.controllers.lean import HAVE_NUMBA, lean
 from cdr_rt.estimation import Differentiator
 from cdr_rt.protocols import PROTOCOLS
 from cdr_rt.reference.trajectory import Trajectory
@@ -86,17 +85,10 @@ def bench_controllers(t: Table, quick: bool) -> None:
             m = Measurement(*(rng.normal(0, s, shape) for s in (0.1, 1, 1, 1)))
             r = Reference(*(rng.normal(0, s, shape) for s in (0.1, 1, 1)))
             c.reset(m, r)
-            us = _median_us(lambda: c.update(m, r), 500 if B is None else 100)  # noqa: B023 - called right here
-            goal = {None: "", 1000: "goal <= 300 us (pid_nftsm)"}[B] if name == "pid_nftsm" else ""
-            t.add("controller update", f"{name} {'2 joints, numpy path' if B is None else '1000 x 2 batched'}", us,
-                  "us", goal)
-            if B is None and HAVE_NUMBA:
-                f = lean(make_controller(cfg, 0.001), 2)
-                f.reset(m, r)
-                f.update(m, r)
-                us_f = _median_us(lambda: f.update(m, r), 2000)  # noqa: B023 - called right here
-                t.add("controller update", f"{name} 2 joints, lean path", us_f, "us",
-                      (("goal <= 10 us; " if name == "pid_nftsm" else "") + f"{us / us_f:.1f}x faster than numpy"))
+            c.update(m, r)
+            us = _median_us(lambda: c.update(m, r), 2000 if B is None else 100)  # noqa: B023 - called right here
+            goal = {None: "goal <= 10 us", 1000: "goal <= 300 us"}[B] if name == "pid_nftsm" else ""
+            t.add("controller update", f"{name} {'2 joints' if B is None else '1000 x 2 batched'}", us, "us", goal)
 
 
 def bench_plant(t: Table, quick: bool) -> None:
@@ -320,11 +312,6 @@ def bench_cycle(t: Table, quick: bool) -> None:
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median", np.median(host) * 1e6, "us",
               "goal <= 50 us")
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side p99", np.percentile(host, 99) * 1e6, "us")
-        # the path before the lean one (numpy controllers, the numpy safety stages), in the same run
-        slow, _ = _host_cycle(_run_cfg(run_name, **{"loop.clock": "lockstep", "case.duration": 1e6,
-                                                    "loop.lean": False}), n // 2)
-        t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median, numpy path (loop.lean: false)",
-              np.median(slow) * 1e6, "us", f"lean path {np.median(slow) / np.median(host):.2f}x faster")
         t.add("lockstep CAN loop", f"{proto}: simulated s per wall s", speed, "x", "incl. the simulated drives")
     run = _run_cfg("arm12", **{"loop.clock": "lockstep", "case.duration": 1e6})
     host, speed = _host_cycle(run, n // 4)
@@ -334,15 +321,14 @@ def bench_cycle(t: Table, quick: bool) -> None:
 
 
 def bench_realtime(t: Table, quick: bool) -> None:
-    """The default run on the wall clock: cycle time and overruns of the lean path, the numpy path
-    (loop.lean: false, the code before the lean path) and the simulator in a process of its own
+    """The default run on the wall clock: cycle time and overruns, and the simulator in a process of its own
     (paper_2dof_proc). Interleaved: ROUNDS turns of each in turn, so that the three see the same
     minutes of this shared machine (its wake latency changes from one minute to the next, and one
     run after the other compared those minutes, not the code: 0.66x to 12x in two bench runs)."""
 
     rounds, seconds = (1, 5.0) if quick else (6, 10.0)
     variants: list[tuple[str, str, dict[str, Any]]] = [
-        ("default run, numpy path", "default", {"loop.lean": False}), ("default run", "default", {}),
+        ("default run", "default", {}),
         ("default run, simulator in its own process", "default", {"robot": "../robots/paper_2dof_proc.yaml"}),
         ("arm12 run (12 joints, 4 buses)", "arm12", {})]
     agg: dict[str, dict[str, Any]] = {
@@ -383,8 +369,6 @@ def bench_realtime(t: Table, quick: bool) -> None:
               "goal <= 250 us" if name_of[label] == "default" else "")
         t.add(group, "wake p99", wake.percentile(99) * 1e6, "us")
         note = f"{a['overruns']} in {total:g} s; an overrun = a wake after the next SYNC"
-        if name_of[label] == "default" and label != "default run, numpy path":
-            note += f"; the numpy path's / this: {per_min['default run, numpy path'] / max(per_min[label], 1e-9):.2f}"
         t.add(group, "overruns per minute", per_min[label], "1/min", note)
         t.add(group, "faults", float(len(a["faults"])), "count", "; ".join(a["faults"]))
         if a["work"] is not None:
