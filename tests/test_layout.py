@@ -43,7 +43,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "cdr_rt.schema": set(),
     "cdr_rt.controllers": {"cdr_rt.schema", "cdr_rt.estimation", "numba"},
     "cdr_rt.estimation": {"cdr_rt.schema", "cdr_rt.controllers", "numba"},
-    "drivers": {"can", "cdr_rt.config", "cdr_rt.schema"},
+    "drivers": {"can", "cdr_rt.config", "cdr_rt.schema", "cdr_rt.protocols"},
 }
 FORBIDDEN_EVERYWHERE_BUT = {"can": {"cdr_rt.rt", "cdr_rt.service", "cdr_rt.study", "cdr_rt.faults", "cdr_rt.bringup",
                                     "cdr_rt.cli", "drivers", "sim_bus"}}

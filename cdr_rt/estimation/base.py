@@ -57,6 +57,18 @@ def compiled(fn: Callable) -> Callable:
     return out
 
 
+def _reseed(z, i, y, h, b0):
+    """After a gap longer than max_gap, joint i's state restarts from the sample y: the velocity
+    from the last sample h ago, f (z row 2) kept where it is the model's disturbance (b0 != 0)."""
+    z[1, i] = (y - z[3, i]) / h
+    z[0, i] = y
+    if b0 == 0.0:
+        z[2, i] = 0.0
+
+
+reseed = compiled(_reseed)
+
+
 def per_joint(values, shape: tuple[int, ...], name: str) -> np.ndarray:
     """A config value (scalar or one per joint) as a flat array over a (..., n) shape."""
     a = np.asarray(values, dtype=float)

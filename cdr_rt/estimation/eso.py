@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.estimation.base import ModelEstimator, per_joint
+from cdr_rt.estimation.base import ModelEstimator, per_joint, reseed
 from cdr_rt.schema import Vec, positive, spec
 
 
@@ -64,11 +64,7 @@ def eso_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
         y = q[i]
         b0 = p[0, i]
         if h > max_gap:
-            # a long gap: re-seed (base.py), keep f where it is the disturbance (b0 != 0)
-            z[1, i] = (y - z[3, i]) / h
-            z[0, i] = y
-            if b0 == 0.0:
-                z[2, i] = 0.0
+            reseed(z, i, y, h, b0)
         else:
             if h == period:         # the gains of the nominal period, computed once
                 g1, g2, g3 = p[2, i], p[3, i], p[4, i]

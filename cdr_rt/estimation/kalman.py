@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.estimation.base import ModelEstimator, compiled, per_joint
+from cdr_rt.estimation.base import ModelEstimator, compiled, per_joint, reseed
 from cdr_rt.schema import Vec, positive, spec
 
 # z rows: 0 q, 1 qd, 2 a (or f), 3 last sample, 4..9 covariance (p00 p01 p02 p11 p12 p22)
@@ -65,10 +65,7 @@ def kalman_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
         y = q[i]
         b0 = p[0, i]
         if h > max_gap:
-            z[1, i] = (y - z[3, i]) / h
-            z[0, i] = y
-            if b0 == 0.0:
-                z[2, i] = 0.0
+            reseed(z, i, y, h, b0)
             for k in range(6):
                 z[4 + k, i] = p[2 + k, i]
         else:

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.estimation.base import ModelEstimator, per_joint
+from cdr_rt.estimation.base import ModelEstimator, per_joint, reseed
 from cdr_rt.schema import Vec, positive, spec
 
 L0, L1, L2 = 1.1, 1.5 * math.sqrt(2.0), 2.0
@@ -68,10 +68,7 @@ def levant_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
         y = q[i]
         b0 = p[2, i]
         if h > max_gap:
-            z[1, i] = (y - z[3, i]) / h
-            z[0, i] = y
-            if b0 == 0.0:
-                z[2, i] = 0.0
+            reseed(z, i, y, h, b0)
         else:
             a = b0 * u_model[i]
             if p[1, i] != 0.0:      # current: predict, then correct with this sample
