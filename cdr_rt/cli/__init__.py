@@ -19,7 +19,7 @@ the exit code. To add a subcommand (e.g. `cdr-rt jog`):
            p.add_argument("--deg", type=float, default=1.0, help="step [deg]")   # help on every argument
 
 2. add `jog` to GROUPS below: that is the one registration line.
-3. add bad arguments for it to BAD_ARGS in tests/test_cli.py (the test fails until every
+3. add bad arguments for it to BAD_ARGS in tests/cli/test_cli.py (the test fails until every
    subcommand has some; it also checks that every argument has a help text).
 
 User errors raise `CliError` (or a `ConfigError`, `RecordingError`, `SweepError` from the

@@ -103,7 +103,7 @@ class Schedule:
         phase), the deadline can sit on the drive's timer, and the wake's jitter decides from cycle
         to cycle whether this period's sample or the last one's is read (measured: docs/realtime.md).
         The drive's crystal is not the host's: its phase drifts, which the bounded read wait and the
-        SYNC-count realignment absorb without re-anchoring (docs/realtime.md, tests/test_timing_emulation.py)."""
+        SYNC-count realignment absorb without re-anchoring (docs/realtime.md, tests/rt/test_timing_emulation.py)."""
         remote = {id(io) for io in self.remote_sync}
         found = next(((io, d) for io in self.buses.values() for d in io.drivers
                       if d.feedback_on_drive_timer or id(io) in remote), None)

@@ -10,7 +10,7 @@ bisected to the boundary between rows that track and rows that do not.
 The pipeline runs through `cdr_rt.study.runner.simulate` with the loop's own timing mapped onto the
 plant's sensor and actuator (`study_equivalent`): the drive's position resolution, its torque
 resolution, the torque clamp of the safety stage, and the loop's sample-to-torque delay as a
-sensor delay. `tests/test_margin.py` shows the mapping matches the CAN loop in lockstep:
+sensor delay. `tests/study/test_margin.py` shows the mapping matches the CAN loop in lockstep:
 an Mbar the tool calls stable runs there, and one it calls unstable faults there.
 
 The warning threshold (WARN_FRACTION, 50 %) leaves room for the wall-clock timing a general-purpose

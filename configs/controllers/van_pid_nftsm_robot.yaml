@@ -17,7 +17,7 @@ gains:
   adaptation: eq23
   # The robot form bounds k4hat at the proposed law's k3max (20): eq (23) only grows, and on a
   # robot it grows without end. Measured in lockstep (the default run, case 1 repeated, the
-  # wall-clock timing emulation of tests/test_timing_emulation.py): unbounded, k4hat passed 1600
+  # wall-clock timing emulation of tests/rt/test_timing_emulation.py): unbounded, k4hat passed 1600
   # by 60 s and the run latched tracking_error at 82 s (the real-time run lost the elbow at 87 s);
   # bounded at 20, 300 s at RMS after 1 s 0.062/0.044 deg, max 0.27/0.15. The study form
   # (van_pid_nftsm.yaml) keeps the paper's unbounded drift.

@@ -13,7 +13,7 @@ from cdr_rt.cli import main
 from cdr_rt.config import load_run
 from cdr_rt.service.canlog import CanLog, asc_start
 from cdr_rt.service.launch import launch
-from test_daemon import write_run
+from daemon_helpers import write_run
 
 from helpers import CONFIGS, ROOT
 

@@ -21,7 +21,7 @@ from cdr_rt.reference.setpoints import (
 )
 from cdr_rt.schema import ConfigError
 from cdr_rt.service.daemon import request
-from test_daemon import start, status, wait_for, write_run
+from daemon_helpers import start, status, wait_for, write_run
 
 from helpers import CONFIGS, examples
 

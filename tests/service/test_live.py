@@ -18,7 +18,7 @@ from cdr_rt.rt.telemetry import Ring
 from cdr_rt.service import paths
 from cdr_rt.service.daemon import Daemon
 from cdr_rt.service.live import SDK_LOGGER, SUBPROTOCOL, LiveView, layout_json
-from test_daemon import wait_for, write_run
+from daemon_helpers import wait_for, write_run
 
 from helpers import ROOT, started
 from live_client import FoxgloveSession, WsClient, validate

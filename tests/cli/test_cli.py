@@ -176,7 +176,7 @@ def _cases() -> list[tuple[str, list[str]]]:
 
 def test_every_subcommand_has_bad_arguments_listed():
     missing = sorted(set(subcommands()) - set(BAD_ARGS))
-    assert not missing, f"add bad arguments for {missing} to BAD_ARGS in tests/test_cli.py"
+    assert not missing, f"add bad arguments for {missing} to BAD_ARGS in tests/cli/test_cli.py"
 
 
 @pytest.mark.parametrize("name,argv", _cases(), ids=lambda x: " ".join(x) if isinstance(x, list) else x)
