@@ -121,6 +121,7 @@ class Controller:
         # Decaying torque offset for bumpless starts of controllers without an integral state.
         self._offset_decay = math.exp(-self.period / bumpless_time) if bumpless_time > 0 else 0.0
         self._shape: tuple[int, ...] = ()
+        self._internals: Mapping[str, np.ndarray] = MappingProxyType({})   # none before the first start
         self._ready = False
 
     # ------------------------------------------------------------- interface

@@ -66,6 +66,6 @@ def test_a_swap_applies_once_and_starts_bumplessly(slot_and_record):
 
 def test_reactions_act_on_a_narrow_interface_not_on_the_loop():
     """No import cycle: the safe state's strategies import neither the loop nor its stages' wiring."""
-    src = Path(__file__).resolve().parent.parent / "cdr_rt" / "rt" / "reactions.py"
+    src = Path(__file__).resolve().parents[2] / "cdr_rt" / "rt" / "reactions.py"
     imported = {n.module for n in ast.walk(ast.parse(src.read_text())) if isinstance(n, ast.ImportFrom)}
     assert "cdr_rt.rt.loop" not in imported and imported, imported
