@@ -9,6 +9,7 @@ import pytest
 
 from cdr_rt import faults as F
 from cdr_rt.config import load_run
+from cdr_rt.protocols import PROTOCOLS
 from cdr_rt.schema import ConfigError
 from cdr_rt.service.recording import read_states
 
@@ -19,7 +20,7 @@ CASES = [(sc, p) for sc in F.SCENARIOS for p in sc.protocols]
 
 @pytest.fixture(scope="module")
 def clean():
-    return {p: F.run_scenario(None, p) for p in F.RUNS}
+    return {p: F.run_scenario(None, p) for p in PROTOCOLS}
 
 
 @pytest.mark.parametrize("sc,protocol", CASES, ids=[f"{sc.kind}-{p}" for sc, p in CASES])
