@@ -19,6 +19,7 @@ import collections
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, cast
 
 import can
@@ -64,6 +65,9 @@ class SimBus(can.BusABC):
         robot.attach(self.channel, self)
         self.rx_dropped = 0
         self.send_error: Exception | None = None     # fault injection sets it (sim_bus.faults)
+        # fault injection: what stands between a send and the bus, (msg, timeout, send) -> None
+        self.tx_hook: Callable[[can.Message, float | None, Callable[[can.Message, float | None], None]], None] | None \
+            = None
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
     def _push(self, msg: can.Message) -> None:
@@ -89,6 +93,12 @@ class SimBus(can.BusABC):
                 self._waiting -= 1
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.tx_hook is not None:
+            self.tx_hook(msg, timeout, self._send_now)
+        else:
+            self._send_now(msg, timeout)
+
+    def _send_now(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.send_error is not None:     # fault injection: an interface gone bus-off / down
             raise self.send_error
         self.robot.deliver(self.channel, msg, self)
@@ -97,7 +107,7 @@ class SimBus(can.BusABC):
         """One cycle's frames at once (drivers.bus_io.BusIO.send): to a robot in another process
         they cross the pipe as one write, not one per frame (each write wakes the other process)."""
         many = getattr(self.robot, "deliver_many", None)
-        if many is None or "send" in vars(self):     # in this process, or a send wrapped by fault injection
+        if many is None or self.tx_hook is not None:     # in this process, or a send behind fault injection
             for msg in msgs:
                 self.send(msg)
             return

@@ -38,7 +38,8 @@ def scenario(kind: str, name_part: str = "") -> F.Scenario:
 
 def test_a_drive_without_a_drive_side_timeout_fails_the_bus_off_row():
     """The shipped MIT robot documents no firmware timeout: with the interface bus-off nothing stops it."""
-    sc = dataclasses.replace(scenario("bus_off"), params={"duration": 5.0}, overrides=None, reset_at=None, duration=1.0)
+    sc = dataclasses.replace(scenario("bus_off"), params={"duration": 5.0}, overrides=None,
+                             needs_drive_timeouts=False, reset_at=None, duration=1.0)
     r = F.run_scenario(sc, "mit")
     observed, ok, detail = F.judge(sc, "mit", r, {})
     assert r["fault"] == "bus_off" and r["drive_timeouts_s"] == [None, None]

@@ -14,7 +14,7 @@ from cdr_rt.faults.spy import TorqueSpy
 from cdr_rt.protocols import protocol as bundle
 from cdr_rt.service.launch import launch
 from drivers.watchdogs import drive_timeouts
-from sim_bus.faults import DriveWatch, FaultInjector, FaultSpec, is_safe
+from sim_bus.faults import DriveWatch, FaultSpec, injector, is_safe
 
 
 def lockstep_run(protocol: str, duration: float, overrides: dict | None = None):
@@ -147,7 +147,7 @@ def run_scenario(sc: Scenario | None, protocol: str, duration: float | None = No
     params = sc.params_for(protocol) if sc else {}
     try:
         if sc is not None and sc.kind not in HARNESS_KINDS:
-            inj = FaultInjector(sim, FaultSpec(sc.kind, start=start, seed=seed, **params))
+            inj = injector(sim, FaultSpec(sc.kind, start=start, seed=seed, **params))
         watch = DriveWatch(sim)
         spy = TorqueSpy(loop.drivers, loop.safety.tau_max)
         for io in loop.buses.values():

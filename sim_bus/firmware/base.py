@@ -1,8 +1,10 @@
 """Common parts of the simulated drives: units, the torque they put on the plant, fault hooks.
 
-A twin declares what the fault injector (sim_bus.faults) needs to know of its protocol: which
+A twin declares what the fault injectors (sim_bus.faults) need to know of its protocol: which
 frames carry its feedback, a payload that decodes to a non-finite or out-of-range value, one
-position step, so the injector names no protocol.
+position step, how its command timeout acts, so the injectors name no protocol. They act through
+the hooks here (TwinHook around every frame and period, `tx_queue` on what the drive transmits,
+`torque_limit` on what its current loop delivers), never by patching a twin.
 """
 
 from __future__ import annotations
@@ -13,6 +15,24 @@ from collections.abc import Callable
 import can
 
 from drivers.base import Units
+
+
+class TwinHook:
+    """Something around a twin's frames and periods (a fault injector, a watch): `before_*` in the
+    reverse order of installation (the newest is outermost), `after_*` in it."""
+
+    def before_period(self, twin: Twin, t: float, q: float, qd: float) -> tuple[float, float]:
+        """The encoder the drive reads this period (a fault may alter it)."""
+        return q, qd
+
+    def after_period(self, twin: Twin, t: float) -> None:
+        """After the drive's own period (its timers)."""
+
+    def before_frame(self, twin: Twin, msg: can.Message, t: float) -> None:
+        """Before the drive takes a frame."""
+
+    def after_frame(self, twin: Twin, msg: can.Message, t: float) -> None:
+        """After it took it."""
 
 
 class Twin(ABC):
@@ -28,6 +48,9 @@ class Twin(ABC):
     transmission: its motor follows the joint it is given."""
 
     protocol = ""
+    # a firmware whose command timeout zeroes the torque and keeps its motor mode (MIT): its safe
+    # state is that timeout having fired, and only a command with torque in it leaves it
+    timeout_keeps_mode = False
 
     def __init__(self, joint, send: Callable[[can.Message], None]):
         self.joint = joint
@@ -35,6 +58,7 @@ class Twin(ABC):
         self.node_id = joint.driver.node_id
         self.units = Units(joint.driver)
         self._send = send
+        self.torque_limit: float | None = None   # fault injection: a current loop in its limit [N m, motor side]
         self.torque_motor = 0.0      # torque the drive applies, motor side [N m]
         self.q = 0.0                 # measured joint position [rad]
         self.qd = 0.0                # joint velocity [rad/s]
@@ -46,11 +70,37 @@ class Twin(ABC):
         self.last_rx = 0.0
         self.frames_in = 0
         self.frames_out = 0
+        self.hooks: list[TwinHook] = []
+        # fault injection: a transmit queue in front of the bus, (msg, transmit) -> None
+        self.tx_queue: Callable[[can.Message, Callable[[can.Message], None]], None] | None = None
+
+    @property
+    def torque_motor(self) -> float:
+        return self._torque_motor
+
+    @torque_motor.setter
+    def torque_motor(self, value: float) -> None:
+        lim = self.torque_limit
+        self._torque_motor = value if lim is None else max(-lim, min(lim, value))
 
     def send(self, msg: can.Message) -> None:
+        if self.tx_queue is not None:
+            self.tx_queue(msg, self._put_on_bus)
+        else:
+            self._put_on_bus(msg)
+
+    def _put_on_bus(self, msg: can.Message) -> None:
         if not self.silent:
             self.frames_out += 1
             self._send(msg)
+
+    def timeout_fired(self) -> bool:
+        """Has the drive's own command timeout zeroed its command (timeout_keeps_mode firmwares)?"""
+        return False
+
+    def state_parts(self) -> list[str]:
+        """The drive's state in words, beyond its torque being on or off (a watch line)."""
+        return []
 
     @property
     @abstractmethod
@@ -86,9 +136,21 @@ class Twin(ABC):
     def motor_shaft_velocity(self) -> float:
         return self.units.motor_velocity(self.phid)
 
-    @abstractmethod
     def on_frame(self, msg: can.Message, t: float) -> None:
-        """A frame on the twin's bus at time t (every frame, its own excepted)."""
+        """A frame on the twin's bus at time t (every frame, its own excepted), through the hooks."""
+        hooks = self.hooks
+        if not hooks:
+            self.receive(msg, t)
+            return
+        for h in reversed(hooks):
+            h.before_frame(self, msg, t)
+        self.receive(msg, t)
+        for h in hooks:
+            h.after_frame(self, msg, t)
+
+    @abstractmethod
+    def receive(self, msg: can.Message, t: float) -> None:
+        """The protocol's handling of a frame (on_frame, after the hooks)."""
 
     def passive(self, msg: can.Message) -> bool:
         """Would on_frame(msg) now leave the plant alone: neither read the encoder nor change the
@@ -97,6 +159,19 @@ class Twin(ABC):
         return False
 
     def on_period(self, t: float, q: float, qd: float) -> None:
+        """A control-period boundary with the joint's measured position and velocity, through the hooks."""
+        hooks = self.hooks
+        if not hooks:
+            self.tick(t, q, qd)
+            return
+        for h in reversed(hooks):
+            q, qd = h.before_period(self, t, q, qd)
+        self.tick(t, q, qd)
+        for h in hooks:
+            h.after_period(self, t)
+
+    def tick(self, t: float, q: float, qd: float) -> None:
+        """The protocol's timers at a period boundary (on_period, after the hooks)."""
         self.q, self.qd = q, qd
         if not self.compliant:       # no plant behind the twin: a rigid transmission
             self.phi, self.phid = q, qd

@@ -190,6 +190,10 @@ class Cia402Twin(Twin):
         # torque in CST only: enabled in homing mode the drive holds the motor still
         return self.state in states.TORQUE_STATES and self._e_mode[0] == protocol.MODE_CST
 
+
+    def state_parts(self) -> list[str]:
+        return [f"state {self.state}"]
+
     def __init__(self, joint, send):
         super().__init__(joint, send)
         o = self.cfg.cia402
@@ -332,7 +336,7 @@ class Cia402Twin(Twin):
         return max(seen) if seen else None
 
     # ------------------------------------------------------------ frames
-    def on_frame(self, msg: can.Message, t: float) -> None:
+    def receive(self, msg: can.Message, t: float) -> None:
         if self.deaf or msg.is_extended_id or msg.is_remote_frame:
             return
         arb, n = msg.arbitration_id, self.node_id
@@ -717,8 +721,8 @@ class Cia402Twin(Twin):
                     elif behaviour == 2:
                         self._nmt(protocol.NMT_STOP, t)
 
-    def on_period(self, t: float, q: float, qd: float) -> None:
-        super().on_period(t, q, qd)
+    def tick(self, t: float, q: float, qd: float) -> None:
+        super().tick(t, q, qd)
         if self._timed:
             self._timers(t)
         if self._event_tpdos_cfg:

@@ -33,6 +33,7 @@ ZERO_STALL = 1.0           # [s] without answers after a set-zero (the flash wri
 
 class MitTwin(Twin):
     protocol = "mit"
+    timeout_keeps_mode = True      # its CAN timeout zeroes the command; the motor mode stays
 
     @property
     def torque_enabled(self) -> bool:
@@ -54,6 +55,13 @@ class MitTwin(Twin):
         self.error_latched = False     # fault injection: an error that does not clear
         self.busy_until = -1.0         # writing a new zero to flash: deaf until then
 
+    def timeout_fired(self) -> bool:
+        return self.timed_out
+
+    def state_parts(self) -> list[str]:
+        return ["motor mode" if self.motor_mode else "not in motor mode"] + (
+            ["firmware timeout: command zeroed"] if self.timed_out else [])
+
     def inject_fault(self, t: float, code: int = 2) -> None:
         self.error = code
         self.motor_mode = False
@@ -71,7 +79,7 @@ class MitTwin(Twin):
                                    error=self.error if self.eight_byte else None)
         self.send(message(self.host_id, data))
 
-    def on_frame(self, msg: can.Message, t: float) -> None:
+    def receive(self, msg: can.Message, t: float) -> None:
         if self.deaf or msg.arbitration_id != self.node_id or len(msg.data) != 8 or t < self.busy_until:
             return
         self.frames_in += 1
@@ -108,8 +116,8 @@ class MitTwin(Twin):
     def last_command_rx(self) -> float | None:
         return self._last_cmd_t if self.frames_in else None
 
-    def on_period(self, t: float, q: float, qd: float) -> None:
-        super().on_period(t, q, qd)
+    def tick(self, t: float, q: float, qd: float) -> None:
+        super().tick(t, q, qd)
         if self.motor_mode:
             if self.timeout and t - self._last_cmd_t > self.timeout + 1e-9:
                 self.last_cmd = ZERO_COMMAND           # zero_commands(): Kp = Kd = torque = 0

@@ -41,6 +41,10 @@ class OdriveTwin(Twin):
     def torque_enabled(self) -> bool:
         return self.state == protocol.AXIS_CLOSED_LOOP
 
+
+    def state_parts(self) -> list[str]:
+        return [f"state {self.state}"]
+
     def __init__(self, joint, send):
         super().__init__(joint, send)
         o = self.cfg.odrive
@@ -87,7 +91,7 @@ class OdriveTwin(Twin):
         """The axis watchdog is fed by any frame addressed to the axis."""
         return self._fed if math.isfinite(self._fed) else None
 
-    def on_frame(self, msg: can.Message, t: float) -> None:
+    def receive(self, msg: can.Message, t: float) -> None:
         if self.deaf or msg.is_extended_id:
             return
         node, cmd = protocol.split_id(msg.arbitration_id)
@@ -164,8 +168,8 @@ class OdriveTwin(Twin):
         self._last_enc = t
         self._send_estimates()
 
-    def on_period(self, t: float, q: float, qd: float) -> None:
-        super().on_period(t, q, qd)
+    def tick(self, t: float, q: float, qd: float) -> None:
+        super().tick(t, q, qd)
         if self.state == protocol.AXIS_CLOSED_LOOP and self.enable_watchdog and self.watchdog > 0 and \
                 t - self._fed > self.watchdog + 1e-9:
             self._error(protocol.WATCHDOG_TIMER_EXPIRED)
