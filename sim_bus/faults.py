@@ -6,7 +6,7 @@ service lost, duplicated, delayed, reordered or corrupted; encoder and drive fau
 the bus itself (SocketCAN error frames, an interface error-passive or bus-off, a babbling node,
 a second master); numbers from a drive that still talks (a frozen position under a live
 velocity, a drive in current limit, a slack cable). A DriveWatch (sim_bus.drive_watch) records
-what every simulated drive did and when. docs/faults.md: the table these make.
+what every simulated drive did and when. docs/reliability.md: the table these make.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ Every row runs a bus spy: not one frame with a non-finite or over-limit torque l
 
 The modules: `scenarios` (the table), `spy` (TorqueSpy), `lockstep` (run_scenario), `bus_vanish`
 and `host_death` (the real-time rows, in separate processes: `procs`), `judges`, `cli` (main, the
-table). The injectors are the simulator's (sim_bus.faults). docs/faults.md: what each row means.
+table). The injectors are the simulator's (sim_bus.faults). docs/reliability.md: what each row means.
 """
 
 from __future__ import annotations

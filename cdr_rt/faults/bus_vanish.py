@@ -32,7 +32,7 @@ def _socketcand_run(protocol: str, port: int):
     """The shipped run in real time over socketcand, PID, overruns skipped. Across two processes over TCP
     on a loaded machine a SYNC's answer is sometimes late by several periods: the scenario is about the
     bus vanishing, so the feedback watchdog gets the slack of that path (30 periods), not the 5 of an
-    in-process or real bus (docs/faults.md)."""
+    in-process or real bus (docs/reliability.md)."""
     run = lockstep_run(protocol, 1e6, {"safety.feedback_timeout_cycles": 30})
     run = dataclasses.replace(run, controller=load_section_pid(),
                               loop=dataclasses.replace(run.loop, clock="realtime", overrun_policy="skip"))

@@ -1,6 +1,6 @@
 """The judges: a row's result against what its scenario expects (lockstep rows: `judge`; the real-time
-host-death rows: `judge_host_death`). The bounds of the real-time rows are what this machine's
-5-70 ms stalls of either process need (docs/faults.md)."""
+host-death rows: `judge_host_death`). The bounds of the real-time rows are what a loaded machine's
+stalls of either process need (docs/reliability.md)."""
 
 from __future__ import annotations
 

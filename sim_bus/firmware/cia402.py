@@ -76,7 +76,20 @@ def _pdo_types_ok(value: int) -> bool:
 
 def od_table(node: int, rated_mnm: int, counts_per_rev: int = 4096) -> dict[tuple[int, int], list]:
     """(index, sub) -> [value, size, signed, writable]. The drive's object dictionary at power-on."""
-    od: dict[tuple[int, int], list] = {
+    od = _device_objects(node, rated_mnm, counts_per_rev)
+    for s in range(1, 5):
+        od[(0x1016, s)] = [0, 4, False, True]             # node id << 16 | time [ms]
+    od.update(_pdo_objects(node))
+    # factory mapping: RPDO1 = controlword + target torque, TPDO1 = statusword + position + torque
+    od[(0x1600, 0)][0], od[(0x1600, 1)][0], od[(0x1600, 2)][0] = 2, 0x60400010, 0x60710010
+    for s, value in enumerate((3, 0x60410010, 0x60640020, 0x60770010)):
+        od[(0x1A00, s)][0] = value
+    return od
+
+
+def _device_objects(node: int, rated_mnm: int, counts_per_rev: int) -> dict[tuple[int, int], list]:
+    """The communication profile's single objects and the drive profile's (CiA 301, CiA 402)."""
+    return {
         (0x1000, 0): [0x00020192, 4, False, False],       # device type: CiA 402 servo
         (0x1001, 0): [0, 1, False, False],                # error register
         (0x1005, 0): [0x80, 4, False, True],              # COB-ID SYNC
@@ -113,8 +126,11 @@ def od_table(node: int, rated_mnm: int, counts_per_rev: int = 4096) -> dict[tupl
         (0x60E4, 1): [0, 4, True, False],                 # the joint encoder [0x6064's increments]
         (0x6502, 0): [(1 << 5) | (1 << 9), 4, False, False],   # supported drive modes: homing, CST
     }
-    for s in range(1, 5):
-        od[(0x1016, s)] = [0, 4, False, True]             # node id << 16 | time [ms]
+
+
+def _pdo_objects(node: int) -> dict[tuple[int, int], list]:
+    """Four RPDOs and four TPDOs: communication parameters and (empty) mappings; PDO1 enabled."""
+    od: dict[tuple[int, int], list] = {}
     for i in range(4):
         od[(0x1400 + i, 0)] = [5, 1, False, False]
         od[(0x1400 + i, 1)] = [(0x200 + 0x100 * i + node) | (0 if i == 0 else 0x80000000), 4, False, True]
@@ -131,10 +147,6 @@ def od_table(node: int, rated_mnm: int, counts_per_rev: int = 4096) -> dict[tupl
         for s in range(1, 9):
             od[(0x1600 + i, s)] = [0, 4, False, True]
             od[(0x1A00 + i, s)] = [0, 4, False, True]
-    # factory mapping: RPDO1 = controlword + target torque, TPDO1 = statusword + position + torque
-    od[(0x1600, 0)][0], od[(0x1600, 1)][0], od[(0x1600, 2)][0] = 2, 0x60400010, 0x60710010
-    for s, value in enumerate((3, 0x60410010, 0x60640020, 0x60770010)):
-        od[(0x1A00, s)][0] = value
     return od
 
 
