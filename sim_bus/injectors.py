@@ -14,7 +14,7 @@ from __future__ import annotations
 import errno
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -35,6 +35,9 @@ from drivers.busload import frame_bits
 
 from .bus import SimBus
 from .firmware.base import TwinHook
+
+if TYPE_CHECKING:
+    from .faults import FaultSpec
 
 INJECTORS: dict[str, type[Injector]] = {}
 
@@ -58,7 +61,7 @@ class Injector(TwinHook):
     """One fault on one joint's drive (its bus for the bus faults), from spec.start for spec.duration.
     Counts what it dropped and injected; `events` says what it did and when (simulated time)."""
 
-    def __init__(self, sim, spec):
+    def __init__(self, sim: Any, spec: FaultSpec) -> None:
         self.sim = sim
         self.spec = spec
         self.rng = np.random.default_rng(spec.seed)
@@ -149,7 +152,7 @@ class Duplicate(Injector):
 class _Holding(Injector):
     """Holds a feedback frame back, to release it later."""
 
-    def __init__(self, sim, spec):
+    def __init__(self, sim: Any, spec: FaultSpec) -> None:
         super().__init__(sim, spec)
         self.held: list[tuple[str, can.Message]] = []
 
@@ -367,7 +370,7 @@ def _wrap_send(bus: SimBus, fn: Callable) -> None:
 
 
 class _BusFault(Injector):
-    def __init__(self, sim, spec):
+    def __init__(self, sim: Any, spec: FaultSpec) -> None:
         super().__init__(sim, spec)
         self._next = spec.start                    # the next frame's instant
         self._sent = 0
@@ -456,7 +459,7 @@ class Babble(_BusFault):
     our frames (the service's and the drives') queue behind the flood, and are lost when they would
     wait past spec.queue."""
 
-    def __init__(self, sim, spec):
+    def __init__(self, sim: Any, spec: FaultSpec) -> None:
         super().__init__(sim, spec)
         self._bus_free = -math.inf                 # when the bus is next free for a frame of ours
         self._babble_acc = 0.0

@@ -4,14 +4,17 @@ the service. Each driver decodes its own torque commands (`Driver.commanded_torq
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from typing import Any
+
+from drivers.base import Driver
 
 
 class TorqueSpy:
     """Decodes every torque command the service sends (a BusIO tap, or frames a second socketcand
     client sees): counts the frames whose torque is non-finite or beyond the joint's limit."""
 
-    def __init__(self, drivers, limits):
+    def __init__(self, drivers: Sequence[Driver], limits: Iterable[float]) -> None:
         self.drivers = list(drivers)
         self.limit = [float(lim) + max(d.torque_resolution(), 1e-9) for d, lim in zip(drivers, limits, strict=True)]
         self.frames = 0
