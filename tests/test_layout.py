@@ -106,8 +106,18 @@ def test_no_import_cycle_between_modules_of_the_real_time_path():
     assert not cycles, cycles
 
 
-def test_the_hardware_daemon_does_not_load_the_simulator():
-    code = ("import sys, cdr_rt.service.daemon, cdr_rt.service.launch, cdr_rt.rt.loop, cdr_rt.cli; "
+def _sim_modules(*modules: str) -> list[str]:
+    code = (f"import sys, {', '.join(modules)}; "
             "print(sorted(m for m in sys.modules if m == 'sim_bus' or m.startswith('sim_bus.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
-    assert out.stdout.strip() == "[]", out.stdout
+    return ast.literal_eval(out.stdout.strip())
+
+
+def test_the_hardware_daemon_does_not_load_the_simulator():
+    assert _sim_modules("cdr_rt.service.daemon", "cdr_rt.service.launch", "cdr_rt.rt.loop") == []
+
+
+def test_the_command_line_loads_no_simulated_robot_until_a_command_runs_one():
+    """The study and bring-up modules model with the plant's equations (sim_bus.plant); the simulated
+    robot itself (world, bus, drives, injectors) is imported by the commands that run one."""
+    assert set(_sim_modules("cdr_rt.cli", "cdr_rt.faults")) <= {"sim_bus", "sim_bus.plant", "sim_bus.kernels"}

@@ -8,11 +8,7 @@ import can
 
 from cdr_rt import faults as F
 from cdr_rt.cli.common import CliError, add_command, choose, names_in, output_file, positive
-from cdr_rt.study import bench as B
 from drivers.probe import probe as probe_bus
-
-BUS_VANISH = "bus_vanish"       # the real-time scenarios faults.main runs beside its SCENARIOS table
-HOST_DEATH = "host_death"
 
 
 def fault_kinds() -> list[str]:
@@ -26,6 +22,8 @@ def faults(args: argparse.Namespace) -> int:
 
 
 def bench(args: argparse.Namespace) -> int:
+    from cdr_rt.study import bench as B  # noqa: PLC0415 - it builds simulated drives: only for this command
+
     output_file(args.json)
     return B.main(quick=args.quick, json_path=args.json, markdown=not args.no_markdown)
 

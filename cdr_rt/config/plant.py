@@ -20,7 +20,7 @@ class CableConfig:
     damping: Vec = spec((50.0, 40.0), nonneg(), doc="KD, cable damping (eq 3) [N m s/rad]")
 
 
-MAX_CHAIN_LINKS = 12   # the range planar_chain is tested over (tests/sim_bus/test_plant.py, tests/rt/test_many_joints.py)
+MAX_CHAIN_LINKS = 12   # planar_chain is tested up to it (tests/sim_bus/test_plant.py, tests/rt/test_many_joints.py)
 
 
 @dataclass(frozen=True)

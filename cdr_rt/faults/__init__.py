@@ -12,16 +12,16 @@ Every row runs a bus spy: not one frame with a non-finite or over-limit torque l
 
 The modules: `scenarios` (the table), `spy` (TorqueSpy), `lockstep` (run_scenario), `bus_vanish`
 and `host_death` (the real-time rows, in separate processes: `procs`), `judges`, `cli` (main, the
-table). The injectors are the simulator's (sim_bus.faults). docs/reliability.md: what each row means.
+table). The injectors are the simulator's (sim_bus.injectors); the runners are imported on first
+use. docs/reliability.md: what each row means.
 """
 
 from __future__ import annotations
 
-from cdr_rt.faults.bus_vanish import load_section_pid, run_bus_vanish
-from cdr_rt.faults.cli import main
-from cdr_rt.faults.host_death import host_death_runs, run_host_death
+import importlib
+from typing import Any
+
 from cdr_rt.faults.judges import BLIP_S, KILL_SLACK_S, SAG_DEG, STEP_DEG, judge, judge_host_death
-from cdr_rt.faults.lockstep import lockstep_run, run_scenario
 from cdr_rt.faults.procs import Daemon, Served, SocketcandSpy, free_port, wait_for
 from cdr_rt.faults.scenarios import (
     CIA_VELOCITY,
@@ -38,6 +38,18 @@ from cdr_rt.faults.scenarios import (
     drive_timeout_overrides,
 )
 from cdr_rt.faults.spy import TorqueSpy
+
+# the runners start simulated robots: imported when first asked for, so that the table (and the CLI
+# that lists its kinds) does not load the simulator
+_RUNNERS = {"load_section_pid": "bus_vanish", "run_bus_vanish": "bus_vanish", "main": "cli",
+            "host_death_runs": "host_death", "run_host_death": "host_death", "lockstep_run": "lockstep",
+            "run_scenario": "lockstep"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _RUNNERS:
+        return getattr(importlib.import_module(f"cdr_rt.faults.{_RUNNERS[name]}"), name)
+    raise AttributeError(f"module 'cdr_rt.faults' has no attribute {name!r}")
 
 __all__ = ["BLIP_S", "CIA_VELOCITY", "EITHER", "HARNESS_KINDS", "KILL_SLACK_S", "REALTIME_KINDS", "RIDE", "RIDE_ANY",
            "SAFE", "SAFE_DRIVE", "SAG_DEG", "SCENARIOS", "SKIP", "STEP_DEG", "Daemon", "Scenario", "Served",

@@ -58,21 +58,23 @@ class Scenario:
     kind: str
     expected: str
     params: dict
-    protocols: tuple[str, ...] = tuple(PROTOCOLS)
-    expected_by: dict | None = None     # protocol -> expected, where it differs
     overrides: dict | None = None       # run-config changes the scenario needs
-    params_by: dict | None = None       # protocol -> injector parameters, where they differ
     causes: tuple[str, ...] | None = None   # the fault causes that count as detecting it (None: any)
     duration: float = 3.0               # simulated run [s]
     start: float = 1.5                  # the fault begins [s]
     reset_at: float | None = None       # an explicit reset at this time [s] (after the fault cleared)
     needs_drive_timeouts: bool = False  # only the drives' own timeouts can stop them: give every drive one
 
-    def expect(self, protocol: str) -> str:
-        return (self.expected_by or {}).get(protocol, self.expected)
+    @property
+    def protocols(self) -> tuple[str, ...]:
+        """The protocols the scenario runs on: those whose bundle does not skip its kind."""
+        return tuple(p.name for p in PROTOCOLS.values() if self.kind not in p.fault_table.skips)
 
-    def params_for(self, protocol: str) -> dict:
-        return {**self.params, **(self.params_by or {}).get(protocol, {})}
+    def expect(self, name: str) -> str:
+        return protocol(name).fault_table.expected.get(self.kind, self.expected)
+
+    def params_for(self, name: str) -> dict:
+        return {**self.params, **protocol(name).fault_table.params.get(self.kind, {})}
 
     def overrides_for(self, protocol: str) -> dict:
         return {**(drive_timeout_overrides(protocol) if self.needs_drive_timeouts else {}), **(self.overrides or {})}
@@ -86,7 +88,7 @@ SCENARIOS = (
     Scenario("reordered frames", "reorder", RIDE_ANY, {"rate": 0.02}),
     Scenario("loss past the watchdog", "loss_burst", SAFE, {"duration": 0.02}),
     # MIT replies of the wrong length are not the driver's (dispatch needs 6 or 8 bytes): a lost frame
-    Scenario("wrong DLC", "corrupt_dlc", SAFE, {}, expected_by={"mit": RIDE}),
+    Scenario("wrong DLC", "corrupt_dlc", SAFE, {}),
     Scenario("wrong id", "corrupt_id", RIDE, {}),
     Scenario("garbage payload (non-finite / out of range)", "corrupt_payload", SAFE, {}),
     Scenario("stuck encoder", "stuck_encoder", SAFE, {}),
@@ -94,10 +96,10 @@ SCENARIOS = (
     # a robot file whose travel crosses +-P_MAX is refused (cdr-rt check: the reply's position is
     # ambiguous there at a start); at run time, the drive's zero moved under a valid file (the vendor
     # tool re-zeroed it): the reply jumps to just below +P_MAX, and case 1 drives it across
-    Scenario("drive's zero moved to +-P_MAX", "encoder_wrap", SAFE, {}, protocols=("mit",)),
+    Scenario("drive's zero moved to +-P_MAX", "encoder_wrap", SAFE, {}),
     Scenario("drive fault", "drive_fault", SAFE, {}),
     Scenario("drive stops answering", "silent_drive", SAFE, {}),
-    Scenario("drive reboots", "reboot", SAFE, {}, protocols=("cia402", "odrive")),
+    Scenario("drive reboots", "reboot", SAFE, {}),
     Scenario("CPU hog (overrun streak)", "cpu_hog", SAFE, {}),
     # ---- the host and the bus fail under the loop
     Scenario("host frozen 300 ms (past the drive timeouts)", "host_freeze", SAFE_DRIVE, {"stall": 0.3},
@@ -116,20 +118,20 @@ SCENARIOS = (
              needs_drive_timeouts=True, causes=(BUS_OFF, BUS_ERROR), duration=1.8, start=0.5, reset_at=1.2),
     # a babbling node above every id of ours (MIT motors listen on 0x001: there it takes 0x000)
     Scenario("babbling node at the full bus rate", "babble", SAFE_DRIVE, {"load": 1.0, "data": bytes(8)},
-             needs_drive_timeouts=True, params_by={"mit": {"frame_id": 0x000}},
+             needs_drive_timeouts=True,
              causes=(STALE_FEEDBACK, BUS_OVERLOAD), duration=1.0, start=0.5),
     # ... that stops after 0.3 s: no motion until the explicit reset at 1.2 s, which resumes
     Scenario("babbling node stops, reset", "babble", SAFE_DRIVE, {"load": 1.0, "data": bytes(8), "duration": 0.3},
-             needs_drive_timeouts=True, params_by={"mit": {"frame_id": 0x000}},
+             needs_drive_timeouts=True,
              causes=(STALE_FEEDBACK, BUS_OVERLOAD), duration=1.8, start=0.5, reset_at=1.2),
     Scenario("babbling node at 35 % of the bus", "babble", SAFE, {"load": 0.35, "data": bytes(8)},
-             params_by={"mit": {"frame_id": 0x000}}, causes=(BUS_OVERLOAD,), duration=1.0, start=0.5),
+             causes=(BUS_OVERLOAD,), duration=1.0, start=0.5),
     # ---- a second master
     Scenario("second master's SYNC", "foreign_frames", SAFE,
-             {"frame_id": cia402.SYNC_ID, "data": b"", "interval": 0.001}, protocols=("cia402",),
+             {"frame_id": cia402.SYNC_ID, "data": b"", "interval": 0.001},
              causes=(SECOND_MASTER,), duration=1.0, start=0.5005),
     Scenario("second master's NMT (start all nodes)", "foreign_frames", SAFE,
-             {"frame_id": cia402.NMT, "data": bytes([cia402.NMT_START, 0]), "count": 1}, protocols=("cia402",),
+             {"frame_id": cia402.NMT, "data": bytes([cia402.NMT_START, 0]), "count": 1},
              causes=(SECOND_MASTER,), duration=1.0, start=0.5),
     Scenario("second master sends our commands", "second_master", SAFE, {}, causes=(SECOND_MASTER,),
              duration=1.0, start=0.5),
@@ -137,7 +139,7 @@ SCENARIOS = (
     Scenario("position frozen, velocity live", "position_frozen", SAFE, {}, overrides=CIA_VELOCITY,
              causes=(POSITION_VELOCITY_MISMATCH,), duration=1.0, start=0.5),
     # ODrive's cyclic frames carry no torque: the mismatch cannot be seen there (docs/reliability.md)
-    Scenario("drive in current limit (3 N m)", "current_limit", SAFE, {"limit": 3.0}, protocols=("cia402", "mit"),
+    Scenario("drive in current limit (3 N m)", "current_limit", SAFE, {"limit": 3.0},
              causes=(TORQUE_MISMATCH,), duration=1.0, start=0.5),
     # the drive's velocity from its motor encoder, its position from the joint's: the motor runs, the link falls
     Scenario("cable goes slack (motor-side velocity)", "cable_slack", SAFE, {"factor": 0.0}, overrides=CIA_VELOCITY,
