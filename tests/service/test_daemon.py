@@ -190,6 +190,7 @@ def test_socketcands_routine_partial_reads_stay_out_of_the_log(caplog):
     f = quiet_routine_reads()
     assert quiet_routine_reads() is f                    # installed once
     lg = logging.getLogger(SOCKETCAND_LOGGER)
+    caplog.set_level(logging.NOTSET, logger=SOCKETCAND_LOGGER)   # another test's harness may have raised it
     before = f.count
     root = logging.getLogger()
     old = root.level
