@@ -171,6 +171,9 @@ class Excited:
     def internals_finite(self) -> bool:
         return self.inner.internals_finite()
 
+    def healthy(self) -> bool:
+        return self.inner.healthy()
+
     def reset(self, meas, ref, tau0=None) -> None:
         self.inner.reset(meas, ref, tau0)
 

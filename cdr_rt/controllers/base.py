@@ -19,7 +19,17 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from cdr_rt.controllers.kernel import IN, TDE_PARAMS, TDE_STATE, TP, TS, all_finite, fill_inputs, first_out_of_bounds
+from cdr_rt.controllers.kernel import (
+    IN,
+    TDE_PARAMS,
+    TDE_STATE,
+    TP,
+    TS,
+    all_finite,
+    fill_inputs,
+    first_out_of_bounds,
+    law_healthy,
+)
 from cdr_rt.controllers.tde import TimeDelayEstimator
 from cdr_rt.estimation import EstimationConfig
 
@@ -178,6 +188,12 @@ class Controller:
     def internals(self) -> Mapping[str, np.ndarray]:
         """Read-only view of the last update's internals (s, sPID, k3hat, Nhat, ...)."""
         return self._internals
+
+    def healthy(self) -> bool:
+        """Adaptive gains inside their bounds and every internal finite, in one compiled call (the
+        safety stage's common case; gains_out_of_bounds and internals_finite say which)."""
+        cols, lo, hi = self._bounds
+        return bool(law_healthy(self._st, cols, lo, hi, self._out))
 
     def internals_finite(self) -> bool:
         """Is every internal (and the torque) finite? Columns of one array: one sum tests them all."""

@@ -182,6 +182,13 @@ def first_out_of_bounds(st, cols, lo, hi):
 
 
 @njit(cache=True)
+def law_healthy(st, cols, lo, hi, out):
+    """The safety stage's verdict on a law: every adaptive gain inside its bounds and every
+    output (torque and internals) finite."""
+    return first_out_of_bounds(st, cols, lo, hi) < 0 and all_finite(out)
+
+
+@njit(cache=True)
 def all_finite(a):
     """Is every element of a 2-D array finite? (NaN and inf survive a sum: one pass.)"""
     total = 0.0

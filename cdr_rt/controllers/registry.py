@@ -88,3 +88,4 @@ def warm_up() -> None:
         c.update(Measurement(z, z, z, z, np.zeros(2, dtype=np.bool_)), Reference(z, z, z))
         c.gains_out_of_bounds()
         c.internals_finite()
+        c.healthy()

@@ -456,9 +456,7 @@ class ControlLoop:
             if self.inbox.pending:
                 self._apply(rec, REFERENCE_REQUESTS)
             ref = self.reference.sample(rec)
-            ref = safety.clamp_reference(ref)
-            safety.check_state(rec.q, rec.qd, ref, rec.k, rec.t)
-            rec.ref = ref
+            rec.ref = safety.check_reference(rec.q, rec.qd, ref, rec.k, rec.t)
         if safety.fault is None:
             if self.inbox.pending:
                 self._apply(rec, CONTROLLER_REQUESTS)

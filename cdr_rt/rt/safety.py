@@ -92,6 +92,7 @@ class Safety:
         """Compile (or load from numba's cache) the checks now, not in the first control cycle."""
         z = np.zeros(len(self.names))
         _ref_inside(z, self.soft_min, self.soft_max)
+        _state_ok(z, z, z, self.soft_min, self.soft_max, self.q_min, self.q_max, self.qd_max, self.e_max)
         _state_code(z, z, z, self.q_min, self.q_max, self.qd_max, self.e_max)
         _limit(z, self.tau_fault, self.tau_max, self.dtau_max, False, z.copy(), z.copy(), self._counts.copy())
 
@@ -118,6 +119,16 @@ class Safety:
             hit = q != ref.q
             self.ref_clamped += hit
             return Reference(q, np.where(hit, 0.0, ref.dq), np.where(hit, 0.0, ref.ddq))
+        return ref
+
+    def check_reference(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> Reference:
+        """clamp_reference, then check_state: the reference the law gets. The common case (the
+        reference inside the soft limits, the state inside the hard ones) is one compiled verdict
+        of the same two checks; anything else clamps, counts and diagnoses."""
+        if _state_ok(q, qd, ref.q, self.soft_min, self.soft_max, self.q_min, self.q_max, self.qd_max, self.e_max):
+            return ref
+        ref = self.clamp_reference(ref)
+        self.check_state(q, qd, ref, cycle, t)
         return ref
 
     def check_state(self, q: np.ndarray, qd: np.ndarray, ref: Reference, cycle: int, t: float) -> None:
@@ -170,7 +181,7 @@ class Safety:
                       rec.k, rec.t)
 
     def check_controller(self, ctrl: Controller, cycle: int, t: float) -> None:
-        if self.fault is not None:
+        if self.fault is not None or ctrl.healthy():
             return
         bad = ctrl.gains_out_of_bounds()
         if bad:
@@ -253,6 +264,11 @@ def _ref_inside(rq, soft_min, soft_max):
         if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
             return False
     return True
+
+
+@njit(cache=True)
+def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
+    return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
 
 
 @njit(cache=True)
