@@ -121,3 +121,24 @@ def test_the_command_line_loads_no_simulated_robot_until_a_command_runs_one():
     """The study and bring-up modules model with the plant's equations (sim_bus.plant); the simulated
     robot itself (world, bus, drives, injectors) is imported by the commands that run one."""
     assert set(_sim_modules("cdr_rt.cli", "cdr_rt.faults")) <= {"sim_bus", "sim_bus.plant", "sim_bus.kernels"}
+
+
+def test_at_most_three_functions_over_sixty_lines_outside_the_numba_kernels():
+    long = []
+    for f in SOURCES:
+        for fn in ast.walk(ast.parse(f.read_text())):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)) and fn.end_lineno is not None:
+                kernel = any("jit" in ast.unparse(d) or "row_kernel" in ast.unparse(d) for d in fn.decorator_list)
+                if fn.end_lineno - fn.lineno + 1 > 60 and not kernel:
+                    long.append(f"{f.relative_to(ROOT)}:{fn.lineno} {fn.name}")
+    assert len(long) <= 3, long
+
+
+def test_the_control_loop_only_wires_its_stages():
+    tree = ast.parse((ROOT / "cdr_rt" / "rt" / "loop.py").read_text())
+    (cls,) = [n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == "ControlLoop"]
+    stores = {n.attr for n in ast.walk(cls) if isinstance(n, ast.Attribute) and isinstance(n.ctx, ast.Store)
+              and isinstance(n.value, ast.Name) and n.value.id == "self"}
+    (cycle,) = [f for f in cls.body if isinstance(f, ast.FunctionDef) and f.name == "cycle"]
+    assert len(stores) <= 25, sorted(stores)
+    assert cycle.end_lineno is not None and cycle.end_lineno - cycle.lineno + 1 <= 30
