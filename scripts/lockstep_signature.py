@@ -41,7 +41,7 @@ def signature(name: str) -> tuple[str, list[float]]:
 def main(names: list[str]) -> int:
     for name in names or RUNS:
         digest, rms = signature(name)
-        print(f"{name:12s} {digest}  rms {['%.5f' % x for x in rms]}")
+        print(f"{name:12s} {digest}  rms {[f'{x:.5f}' for x in rms]}")
     return 0
 
 
