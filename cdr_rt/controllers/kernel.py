@@ -66,6 +66,19 @@ def sig(x, a):
 
 
 @njit(cache=True, inline="always")
+def delayed(st, j, c0, n, x):
+    """A shift register of n values in row j from column c0: pushes x, returns x of n calls ago
+    (x itself for n = 0)."""
+    if n == 0:
+        return x
+    old = st[j, c0]
+    for i in range(n - 1):
+        st[j, c0 + i] = st[j, c0 + i + 1]
+    st[j, c0 + n - 1] = x
+    return old
+
+
+@njit(cache=True, inline="always")
 def tde(p, st, j, qdd, tau_last, hold, h0):
     """Eq (18), Nhat(t) = tau(t-L) - Mbar qdd(t-L), then the Nhat low-pass; returns Nhat.
 
@@ -74,22 +87,8 @@ def tde(p, st, j, qdd, tau_last, hold, h0):
     acceleration spans a feedback gap, so Nhat and the filter keep their values (the histories
     move on)."""
     dt = int(p[j, TP.dt])
-    dq = int(p[j, TP.dq])
-    if dt > 0:
-        tau_l = st[j, h0]
-        for i in range(dt - 1):
-            st[j, h0 + i] = st[j, h0 + i + 1]
-        st[j, h0 + dt - 1] = tau_last
-    else:
-        tau_l = tau_last
-    q0 = h0 + dt
-    if dq > 0:
-        qdd_l = st[j, q0]
-        for i in range(dq - 1):
-            st[j, q0 + i] = st[j, q0 + i + 1]
-        st[j, q0 + dq - 1] = qdd
-    else:
-        qdd_l = qdd
+    tau_l = delayed(st, j, h0, dt, tau_last)
+    qdd_l = delayed(st, j, h0 + dt, int(p[j, TP.dq]), qdd)
     if hold > 0.5:
         return st[j, TS.nhat]
     x = tau_l - p[j, TP.mbar] * qdd_l

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -55,6 +56,14 @@ def compiled(fn: Callable) -> Callable:
         out = njit(cache=True, fastmath=False)(fn)
     _JIT[fn] = out
     return out
+
+
+def _interval(h, period):
+    """A sample's interval: its own dt where that is a positive finite number, else the period."""
+    return h if h > 0.0 and math.isfinite(h) else period
+
+
+interval = compiled(_interval)
 
 
 def _reseed(z, i, y, h, b0):

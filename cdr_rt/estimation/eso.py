@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.estimation.base import ModelEstimator, per_joint, reseed
+from cdr_rt.estimation.base import ModelEstimator, interval, per_joint, reseed
 from cdr_rt.schema import Vec, positive, spec
 
 
@@ -58,9 +58,7 @@ def eso_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
     """One sample of the current discrete ESO per joint. z rows: q, qd, f, last sample;
     p rows: b0, w_o, and the three gains at the nominal period."""
     for i in range(q.shape[0]):
-        h = dt[i]
-        if not (h > 0.0) or not math.isfinite(h):
-            h = period
+        h = interval(dt[i], period)
         y = q[i]
         b0 = p[0, i]
         if h > max_gap:

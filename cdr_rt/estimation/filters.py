@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from cdr_rt.estimation.base import KernelEstimator
+from cdr_rt.estimation.base import KernelEstimator, interval
 
 # state rows: previous sample, previous qd, velocity filter y z1 z2, acceleration filter y z1 z2
 ROWS = 8
@@ -99,9 +99,7 @@ class LowPass:
 
 def filters_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
     for i in range(q.shape[0]):
-        h = dt[i]
-        if not (h > 0.0) or not math.isfinite(h):
-            h = period
+        h = interval(dt[i], period)
         y = q[i]
         if h > max_gap:
             qd = (y - z[0, i]) / h

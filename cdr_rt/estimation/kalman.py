@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.estimation.base import ModelEstimator, compiled, per_joint, reseed
+from cdr_rt.estimation.base import ModelEstimator, compiled, interval, per_joint, reseed
 from cdr_rt.schema import Vec, positive, spec
 
 # z rows: 0 q, 1 qd, 2 a (or f), 3 last sample, 4..9 covariance (p00 p01 p02 p11 p12 p22)
@@ -59,9 +59,7 @@ class KalmanConfig:
 def kalman_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
     """One predict-correct cycle per joint with Phi(dt), Q(dt) of the sample's own dt."""
     for i in range(q.shape[0]):
-        h = dt[i]
-        if not (h > 0.0) or not math.isfinite(h):
-            h = period
+        h = interval(dt[i], period)
         y = q[i]
         b0 = p[0, i]
         if h > max_gap:

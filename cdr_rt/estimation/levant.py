@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdr_rt.estimation.base import ModelEstimator, per_joint, reseed
+from cdr_rt.estimation.base import ModelEstimator, interval, per_joint, reseed
 from cdr_rt.schema import Vec, positive, spec
 
 L0, L1, L2 = 1.1, 1.5 * math.sqrt(2.0), 2.0
@@ -62,9 +62,7 @@ def levant_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
     """One discrete step per joint. z rows: z0, z1, z2, last sample; p rows: L, current (0/1), b0,
     l2 L^(1/3), l1 L^(2/3), l0 L (the gains, precomputed: a power costs more than the rest of the step)."""
     for i in range(q.shape[0]):
-        h = dt[i]
-        if not (h > 0.0) or not math.isfinite(h):
-            h = period
+        h = interval(dt[i], period)
         y = q[i]
         b0 = p[2, i]
         if h > max_gap:
