@@ -182,7 +182,7 @@ class Controller:
         if held and self.tde is not None:
             self.tde.held += 1
         type(self).kernel(self._p, self._st, inp, self._out, self.period)
-        return self._out[:, 0].reshape(self._shape).copy()
+        return self._tau.copy()
 
     @property
     def internals(self) -> Mapping[str, np.ndarray]:
@@ -238,6 +238,7 @@ class Controller:
         self._inp = np.zeros((rows, len(IN)))
         self._out = np.zeros((rows, len(self.O)))
         self._shape = tuple(shape)
+        self._tau = self._out[:, 0].reshape(shape)          # the torque column, in the law's shape (a view)
         self._flat = len(shape) == 1
         self._holds = (np.zeros(rows, dtype=np.bool_), np.ones(rows, dtype=np.bool_))   # hold=False / True
         self._in_views = [self._inp[:, c].reshape(shape) for c in range(len(IN))]

@@ -79,6 +79,7 @@ class Trajectory:
             ead = _expm(aug * period)
             self._ad = ead[:3, :3]
             self._bd = ead[:3, 3]
+        self._smooth = cfg.type == "smooth" and not self._filt      # case 1: sample is one compiled call
         self.reset()
         if cfg.type == "smooth":
             self.raw(0.0)      # compile (or load) it now, not in the first control cycle
@@ -94,7 +95,7 @@ class Trajectory:
         tt = t + self.phase
         A, w = self.amp, self.w
         if c == "smooth":     # case 1, every cycle of the default run: one compiled call
-            return _smooth(tt, w, self.off, A, self._aw, self._aww)
+            return _smooth(t, self.phase, w, self.off, A, self._aw, self._aww)
         z = np.zeros(self.n)
         if c == "sine":
             return self.off + A * np.sin(w * tt), A * w * np.cos(w * tt), -A * w * w * np.sin(w * tt)
@@ -113,6 +114,8 @@ class Trajectory:
         return self.off + z, z, z.copy()  # hold
 
     def sample(self, t: float) -> Reference:
+        if self._smooth:
+            return Reference(*_smooth(t, self.phase, self.w, self.off, self.amp, self._aw, self._aww))
         q, dq, ddq = self.raw(t)
         if not self._filt:
             return Reference(q, dq, ddq)
@@ -126,12 +129,12 @@ class Trajectory:
 
 
 @compiled
-def _smooth(tt, w, off, A, aw, aww):
-    """Case 1's reference offset + A (1 - cos w t) and its derivatives (q, dq, ddq)."""
-    n = tt.shape[0]
+def _smooth(t, phase, w, off, A, aw, aww):
+    """Case 1's reference offset + A (1 - cos w (t + phase)) and its derivatives (q, dq, ddq)."""
+    n = phase.shape[0]
     q, dq, ddq = np.empty(n), np.empty(n), np.empty(n)
     for j in range(n):
-        wt = w[j] * tt[j]
+        wt = w[j] * (t + phase[j])
         cs, sn = np.cos(wt), np.sin(wt)
         q[j] = off[j] + A[j] - A[j] * cs
         dq[j] = aw[j] * sn
