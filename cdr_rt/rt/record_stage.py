@@ -60,12 +60,7 @@ class RecordStage:
         sims = self.sims
         rec.sim_s = sum(s.pumped_s for s in sims) - self._sim0 if sims else 0.0
         st = self.stats
-        st.hist["read"].add(rec.read_s)
-        st.hist["compute"].add(rec.compute_s)
-        st.hist["write"].add(rec.write_s)
-        st.hist["cycle"].add(rec.cycle_s)
-        st.hist["sim"].add(rec.sim_s)
-        st.hist["host_cycle"].add(rec.cycle_s - rec.sim_s)
+        st.add_cycle(rec.read_s, rec.compute_s, rec.write_s, rec.cycle_s, rec.sim_s)
         st.cycles += 1
         e = self.error(rec, running)
         self.telemetry(rec, e)

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdr_rt.estimation.base import compiled
+
 # ------------------------------------------------------------------ absolute sleep
 
 _CLOCK_MONOTONIC = 1
@@ -101,32 +103,38 @@ class WallClock:
 
 # ------------------------------------------------------------------ histograms
 
+_LO = 1e-7      # [s] the lowest bin's upper edge
+
+
 class Histogram:
-    """Log-spaced, preallocated: recording is O(1) with no allocation (safe inside the cycle)."""
+    """Log-spaced, preallocated: recording is O(1) with no allocation (safe inside the cycle).
 
-    LO, HI, BINS = 1e-7, 10.0, 400
+    Its bins and its (samples, sum, max) may be rows of a LoopStats' arrays, which records all of
+    a cycle's phases in one compiled call (`LoopStats.add_cycle`)."""
 
-    def __init__(self, name: str):
+    LO, HI, BINS = _LO, 10.0, 400
+
+    def __init__(self, name: str, counts: np.ndarray | None = None, acc: np.ndarray | None = None):
         self.name = name
-        self.counts = np.zeros(self.BINS + 2, dtype=np.int64)
+        self.counts = np.zeros(self.BINS + 2, dtype=np.int64) if counts is None else counts
+        self._acc = np.zeros(3) if acc is None else acc          # samples, sum, max
         self._scale = self.BINS / math.log(self.HI / self.LO)
         self._log_lo = math.log(self.LO)
-        self.max = 0.0
-        self.n = 0
-        self.total = 0.0
+
+    @property
+    def n(self) -> int:
+        return int(self._acc[0])
+
+    @property
+    def total(self) -> float:
+        return float(self._acc[1])
+
+    @property
+    def max(self) -> float:
+        return float(self._acc[2])
 
     def add(self, x: float) -> None:
-        if x <= self.LO:
-            i = 0
-        else:
-            i = int((math.log(x) - self._log_lo) * self._scale) + 1
-            if i > self.BINS:
-                i = self.BINS + 1
-        self.counts[i] += 1
-        self.n += 1
-        self.total += x
-        if x > self.max:
-            self.max = x
+        _add(self.counts, self._acc, x, self._log_lo, self._scale)
 
     def percentile(self, p: float) -> float:
         if self.n == 0:
@@ -145,16 +153,42 @@ class Histogram:
 
     def reset(self) -> None:
         self.counts[:] = 0
-        self.max = 0.0
-        self.n = 0
-        self.total = 0.0
+        self._acc[:] = 0.0
 
     def merge(self, other: Histogram) -> None:
         """Add another histogram's samples (the same bins): runs taken in turns, read as one."""
         self.counts += other.counts
-        self.n += other.n
-        self.total += other.total
-        self.max = max(self.max, other.max)
+        self._acc[0] += other._acc[0]
+        self._acc[1] += other._acc[1]
+        self._acc[2] = max(self._acc[2], other._acc[2])
+
+
+@compiled
+def _add(counts, acc, x, log_lo, scale):
+    """One sample into its log-spaced bin (Histogram.LO/HI/BINS) and the (samples, sum, max)."""
+    bins = counts.shape[0] - 2
+    if x <= _LO:
+        i = 0
+    else:
+        i = int((math.log(x) - log_lo) * scale) + 1
+        if i > bins:
+            i = bins + 1
+    counts[i] += 1
+    acc[0] += 1.0
+    acc[1] += x
+    if x > acc[2]:
+        acc[2] = x
+
+
+@compiled
+def _add_cycle(counts, acc, read, compute, write, cycle, sim, log_lo, scale):
+    """A cycle's phases after the wake into their histograms (rows 1..6 of PHASES)."""
+    _add(counts[1], acc[1], read, log_lo, scale)
+    _add(counts[2], acc[2], compute, log_lo, scale)
+    _add(counts[3], acc[3], write, log_lo, scale)
+    _add(counts[4], acc[4], cycle, log_lo, scale)
+    _add(counts[5], acc[5], sim, log_lo, scale)
+    _add(counts[6], acc[6], cycle - sim, log_lo, scale)
 
 
 # sim: the simulated robot's own work done in the loop's thread during the cycle (an in-process
@@ -164,12 +198,23 @@ PHASES = ("wake", "read", "compute", "write", "cycle", "sim", "host_cycle")
 
 class LoopStats:
     def __init__(self):
-        self.hist = {p: Histogram(p) for p in PHASES}
+        self._counts = np.zeros((len(PHASES), Histogram.BINS + 2), dtype=np.int64)
+        self._acc = np.zeros((len(PHASES), 3))
+        self.hist = {p: Histogram(p, self._counts[i], self._acc[i]) for i, p in enumerate(PHASES)}
+        h = self.hist["cycle"]
+        self._log_lo, self._scale = h._log_lo, h._scale
+        # compile (or load) the recording now, not in the first cycle
+        _add_cycle(np.zeros_like(self._counts), np.zeros_like(self._acc), 1e-6, 1e-6, 1e-6, 3e-6, 0.0,
+                   self._log_lo, self._scale)
         self.cycles = 0
         self.overruns = 0
         self.skipped = 0
         self.streak = 0
         self.max_streak = 0
+
+    def add_cycle(self, read: float, compute: float, write: float, cycle: float, sim: float) -> None:
+        """The phases of one cycle (PHASES after the wake; host_cycle = cycle - sim), one call."""
+        _add_cycle(self._counts, self._acc, read, compute, write, cycle, sim, self._log_lo, self._scale)
 
     def summary(self) -> dict:
         return {"cycles": self.cycles, "overruns": self.overruns, "skipped_periods": self.skipped,
