@@ -89,20 +89,40 @@ def per_joint(values, shape: tuple[int, ...], name: str) -> np.ndarray:
         raise ValueError(f"{name}: {a.size} values do not fit joints shaped {shape}") from None
 
 
-def carry_step(z, out, u, b0, tau_j, dt, period, max_gap, q_now, first):
-    """One interval of the carry over torque_delay (q_now, out[0] = qd advanced under tau_j with the
-    model's f = out[1] - b0 u held); first: start from the estimate at the sample (z[0], z[1])."""
+def _carry_step(z, qd_out, qdd_out, u, b0, tau_j, dt, period, max_gap, q_now, first):
+    """One interval of the carry over torque_delay (q_now, qd_out advanced under tau_j with the
+    model's f = qdd_out - b0 u held); first: start from the estimate at the sample (z[0], z[1])."""
     for i in range(u.shape[0]):
         h = dt[i]
         if not (h > 0.0 and h <= max_gap):
             h = period
         if first:
             q_now[i] = z[0, i]
-            out[0, i] = z[1, i]
-        a = out[1, i] - b0[i] * u[i] + b0[i] * tau_j[i]
-        v = out[0, i]
+            qd_out[i] = z[1, i]
+        a = qdd_out[i] - b0[i] * u[i] + b0[i] * tau_j[i]
+        v = qd_out[i]
         q_now[i] += h * v + 0.5 * h * h * a
-        out[0, i] = v + h * a
+        qd_out[i] = v + h * a
+
+
+carry_step = compiled(_carry_step)
+
+
+def _carry_delayed(z, qd_out, qdd_out, u, b0, hist, dt, period, max_gap, q_now):
+    """After a step whose model input was hist[0] (the torque of torque_delay intervals ago): push u
+    into the shift register hist (oldest row first) and carry (q, qd) from the sample over the
+    torques that acted since, oldest first (exact for the model's constant f)."""
+    d = hist.shape[0]
+    for k in range(d - 1):
+        for i in range(u.shape[0]):
+            hist[k, i] = hist[k + 1, i]
+    for i in range(u.shape[0]):
+        hist[d - 1, i] = u[i]
+    for k in range(d):
+        carry_step(z, qd_out, qdd_out, u, b0, hist[k], dt, period, max_gap, q_now, k == 0)
+
+
+carry_delayed = compiled(_carry_delayed)
 
 
 class KernelEstimator:
@@ -110,14 +130,14 @@ class KernelEstimator:
 
     Subclasses set ROWS (state rows per joint), build `self._p` (parameter rows, flat over the
     joints) in `_params`, seed the state in `_seed`, and name their step function in STEP with
-    signature step(z, p, q, dt, u_model, u_pair, out, period, max_gap).
+    signature step(z, p, q, dt, u_model, u_pair, qd_out, qdd_out, period, max_gap).
     """
 
     METHOD = ""
     ROWS = 4
     fuses_motor = False            # takes no motor encoder beside the sample (cdr_rt.estimation.fused does)
     # the predictor (cdr_rt.estimation.predict) advances the stage's sample over the whole horizon: the
-    # estimate carries nothing past the sample (False: it starts from .q, carried over torque_delay)
+    # estimate carries nothing past the sample (False: it starts from .position, carried over torque_delay)
     predict_from_sample = False
     cfg: Any = None
     inertia: Any = None            # the model's inertia J per joint (b0 = 1/J); None = the law's Mbar
@@ -140,13 +160,17 @@ class KernelEstimator:
         if self.torque_input and self.mbar is not None and not np.all(self.mbar > 0):
             raise ValueError(f"estimation.method {self.METHOD!r}: Mbar must be > 0, got {self.mbar}")
         self._step = compiled(type(self).STEP)
-        self._carry = compiled(carry_step)
+        self._carry = carry_delayed
         self._z: np.ndarray | None = None
-        self._q_now: np.ndarray | None = None
         self._shape: tuple[int, ...] = ()
-        self._tau_hist: list[np.ndarray] = []
+        # the torques of the last torque_delay intervals, oldest row first (a shift register)
+        self._hist = np.zeros((self.torque_delay, 0))
+        self._q_now = np.zeros(0)
         self.qd: np.ndarray = np.zeros(0)      # the last estimate (empty before the first reset)
         self.qdd: np.ndarray = np.zeros(0)
+        # the position estimate at the current instant (a view, valid until the next update; None before
+        # the first reset): the filtered sample, carried over torque_delay intervals
+        self.position: np.ndarray | None = None
         self._warm()
 
     # ---------------------------------------------------------------- subclass hooks
@@ -171,11 +195,13 @@ class KernelEstimator:
             self._p = self._params(shape, self._b0flat)
             self._nominal = np.full(qf.size, self.period)
             self._zero = np.zeros(qf.size)
+            self._q_now = np.zeros(qf.size)
         z = np.zeros((self.ROWS, qf.size))
         self._seed(z, self._p, qf, qdf, qddf)
         self._z = z
-        self._tau_hist = [self._zero.copy() for _ in range(self.torque_delay)]
-        self._q_now = None
+        self._hist = np.zeros((self.torque_delay, qf.size))
+        self._u_model = self._hist[0] if self.torque_delay else None
+        self.position = z[0].reshape(shape)
         self.qd, self.qdd = qdf.reshape(shape), qddf.reshape(shape)
 
     def update(self, q, dt=None, tau=None) -> tuple[np.ndarray, np.ndarray]:
@@ -184,54 +210,43 @@ class KernelEstimator:
             self.reset(q)
             return self.qd, self.qdd
         shape = self._shape
-        # the control loop's lean path: float arrays of the reset shape go to the kernel as they are
-        if type(q) is np.ndarray and q.shape == shape and q.ndim == 1 and q.dtype is _F8:
-            qf = q
-        else:
-            qf = self._flat(q, "q")
+        qf = self._flat(q, "q")
         if dt is None:
             dtf = self._nominal
         elif np.ndim(dt) == 0:
             dtf = np.full(qf.size, float(dt))
         else:
             dtf = self._flat(dt, "dt")   # (a read-only broadcast view would make numba compile a 2nd signature)
-        if tau is None:
-            u = self._zero
-        elif type(tau) is np.ndarray and tau.shape == shape and tau.ndim == 1 and tau.dtype is _F8:
-            u = tau
-        else:
-            u = self._flat(tau, "tau")
-        if self.torque_delay:
-            self._tau_hist.append(u.copy())
-            u_model = self._tau_hist.pop(0)
-        else:
-            u_model = u
+        u = self._zero if tau is None else self._flat(tau, "tau")
         out = np.empty((2, qf.size))
-        self._step(self._z, self._p, qf, dtf, u_model, u, out, self.period, self.max_gap)
-        if self.torque_delay:
-            # the sample is torque_delay intervals old: carry (q, qd) over them through the model with the
-            # torques that acted since (oldest first), exact for the model's constant f
-            q_now = np.empty(qf.size)
-            carry = self._carry
-            carry(self._z, out, u, self._b0flat, self._tau_hist[0], dtf, self.period, self.max_gap, q_now, 1)
-            for tau_j in self._tau_hist[1:]:
-                carry(self._z, out, u, self._b0flat, tau_j, dtf, self.period, self.max_gap, q_now, 0)
-            self._q_now = q_now.reshape(shape)
-        if len(shape) == 1:
-            self.qd, self.qdd = out[0], out[1]
-        else:
+        self.advance(qf, dtf, u, out[0], out[1])
+        if len(shape) != 1:
             self.qd, self.qdd = out[0].reshape(shape), out[1].reshape(shape)
         return self.qd, self.qdd
 
+    def advance(self, q: np.ndarray, dt: np.ndarray, tau: np.ndarray, qd_out: np.ndarray,
+                qdd_out: np.ndarray) -> None:
+        """`update` on flat float64 arrays of the reset size (dt per joint, tau the torque of the last
+        interval), writing the estimate into qd_out and qdd_out: the control loop's lean path."""
+        z = self._z
+        if z is None:
+            self.reset(q)
+            qd_out[:], qdd_out[:] = self.qd, self.qdd
+            return
+        d = self.torque_delay
+        self._step(z, self._p, q, dt, self._u_model if d else tau, tau, qd_out, qdd_out, self.period, self.max_gap)
+        if d:
+            # the sample is torque_delay intervals old: carry (q, qd) over them through the model with the
+            # torques that acted since
+            self._carry(z, qd_out, qdd_out, tau, self._b0flat, self._hist, dt, self.period, self.max_gap,
+                        self._q_now)
+            self.position = self._q_now.reshape(self._shape) if len(self._shape) != 1 else self._q_now
+        self.qd, self.qdd = qd_out, qdd_out
+
     @property
     def q(self) -> np.ndarray | None:
-        """The position estimate at the current instant: the filtered sample, carried over torque_delay
-        intervals (the law uses the raw sample today; with a delayed sensor this one is not late)."""
-        if self._z is None:
-            return None
-        if self.torque_delay and self._q_now is not None:
-            return self._q_now.copy()
-        return self._z[0].reshape(self._shape).copy()
+        """A copy of `position` (the law uses the raw sample today; with a delayed sensor this one is not late)."""
+        return None if self.position is None else self.position.copy()
 
     # ---------------------------------------------------------------- helpers
     def _flat(self, a, name: str) -> np.ndarray:
@@ -254,17 +269,17 @@ class KernelEstimator:
         return 1.0 / per_joint(self.mbar, shape, "mbar")
 
     def _warm(self) -> None:
-        """Compile (or load) the kernel now, not in the first cycle of a real-time run."""
+        """Compile (or load) the kernels now, not in the first cycle of a real-time run."""
         cfg = self.cfg
         n = max([len(v) for v in vars(cfg).values() if isinstance(v, tuple)] + [1]) if cfg is not None else 1
         p = self._params((n,), np.full(n, 1.0 if self.torque_input else 0.0))
-        z = np.zeros((self.ROWS, p.shape[1]))
-        self._seed(z, p, np.zeros(p.shape[1]), np.zeros(p.shape[1]), np.zeros(p.shape[1]))
-        v = np.zeros(p.shape[1])
-        self._step(z, p, v, np.full(p.shape[1], self.period), v, v, np.empty((2, p.shape[1])),
-                   self.period, self.max_gap)
-        self._carry(z, np.zeros((2, p.shape[1])), v, v, v, np.full(p.shape[1], self.period), self.period,
-                    self.max_gap, np.empty(p.shape[1]), 1)
+        m = p.shape[1]
+        z = np.zeros((self.ROWS, m))
+        self._seed(z, p, np.zeros(m), np.zeros(m), np.zeros(m))
+        v, out = np.zeros(m), np.zeros((2, m))
+        self._step(z, p, v, np.full(m, self.period), v, v, out[0], out[1], self.period, self.max_gap)
+        self._carry(z, out[0], out[1], v, v, np.zeros((max(self.torque_delay, 1), m)), np.full(m, self.period),
+                    self.period, self.max_gap, np.zeros(m))
 
 
 class ModelEstimator(KernelEstimator):

@@ -54,7 +54,7 @@ def eso_gains(w, h):
     return 1.0 - beta * beta * beta, 1.5 * c * c * (1.0 + beta) / h, c * c * c / (h * h)
 
 
-def eso_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
+def eso_step(z, p, q, dt, u_model, u_pair, qd_out, qdd_out, period, max_gap):
     """One sample of the current discrete ESO per joint. z rows: q, qd, f, last sample;
     p rows: b0, w_o, and the three gains at the nominal period."""
     for i in range(q.shape[0]):
@@ -78,8 +78,8 @@ def eso_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
             z[1, i] = x1 + g2 * e
             z[2, i] = z[2, i] + g3 * e
         z[3, i] = y
-        out[0, i] = z[1, i]
-        out[1, i] = z[2, i] + b0 * u_pair[i]
+        qd_out[i] = z[1, i]
+        qdd_out[i] = z[2, i] + b0 * u_pair[i]
 
 
 class ExtendedStateObserver(ModelEstimator):

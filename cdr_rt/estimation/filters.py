@@ -97,7 +97,7 @@ class LowPass:
         return y
 
 
-def filters_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
+def filters_step(z, p, q, dt, u_model, u_pair, qd_out, qdd_out, period, max_gap):
     for i in range(q.shape[0]):
         h = interval(dt[i], period)
         y = q[i]
@@ -136,8 +136,8 @@ def filters_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
                 qdd = xa
         z[0, i] = y
         z[1, i] = qd
-        out[0, i] = qd
-        out[1, i] = qdd
+        qd_out[i] = qd
+        qdd_out[i] = qdd
 
 
 class Differentiator(KernelEstimator):
@@ -165,10 +165,3 @@ class Differentiator(KernelEstimator):
             z[row] = x
             z[row + 1] = x * (1.0 - p[base + 2])
             z[row + 2] = x * (p[base + 4] - p[base + 6])
-
-    @property
-    def q(self):
-        """The position estimate: the last sample."""
-        return None if self._z is None else self._z[0].reshape(self._shape).copy()
-
-

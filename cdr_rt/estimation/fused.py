@@ -133,6 +133,10 @@ class MotorFusion:
     def q(self) -> np.ndarray | None:
         return self.inner.q
 
+    @property
+    def position(self) -> np.ndarray | None:
+        return self.inner.position
+
     def observe_motor(self, q_motor: np.ndarray, fresh: np.ndarray | None = None) -> None:
         """The motor encoder [rad, joint side] that comes with the next sample; `fresh`: which joints
         have a new sample this cycle (a stale joint's motor reading is not new either)."""
@@ -167,6 +171,16 @@ class MotorFusion:
         return out.reshape(shape)
 
     def update(self, q, dt=None, tau=None) -> tuple[np.ndarray, np.ndarray]:
+        return self.inner.update(self._fused(q, dt), dt, tau)
+
+    def advance(self, q: np.ndarray, dt: np.ndarray, tau: np.ndarray, qd_out: np.ndarray,
+                qdd_out: np.ndarray) -> None:
+        """`update` on flat float64 arrays into qd_out, qdd_out (KernelEstimator.advance)."""
+        self.inner.advance(self._fused(q, dt), dt, tau, qd_out, qdd_out)
+
+    def _fused(self, q, dt) -> np.ndarray:
+        """`fuse`, once the motor encoder has been observed (refused before), warning once about a
+        joint that never reports one."""
         if self._qm is None:
             # tuned for the fused position, the inner estimator on the joint encoder alone can be far
             # off its best (docs/accuracy.md): refuse rather than run it so
@@ -182,7 +196,7 @@ class MotorFusion:
                 log.warning("estimation.motor_encoder.fuse: joint(s) %s report no motor encoder (CiA 402: "
                             "driver.cia402.other_encoder_mapped: true; MIT, ODrive: none): the joint encoder alone "
                             "there", missing)
-        return self.inner.update(self.fuse(q, dt), dt, tau)
+        return self.fuse(q, dt)
 
 
 __all__ = ["MotorEncoderConfig", "MotorFusion"]

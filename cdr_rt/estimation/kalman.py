@@ -56,7 +56,7 @@ class KalmanConfig:
     inertia: Vec | None = spec(None, positive(), doc="the model's inertia J per joint [kg m^2]; null = the law's Mbar")
 
 
-def kalman_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
+def kalman_step(z, p, q, dt, u_model, u_pair, qd_out, qdd_out, period, max_gap):
     """One predict-correct cycle per joint with Phi(dt), Q(dt) of the sample's own dt."""
     for i in range(q.shape[0]):
         h = interval(dt[i], period)
@@ -95,8 +95,8 @@ def kalman_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
             z[8, i] = m12 - k1 * m02
             z[9, i] = m22 - k2 * m02
         z[3, i] = y
-        out[0, i] = z[1, i]
-        out[1, i] = z[2, i] + b0 * u_pair[i]
+        qd_out[i] = z[1, i]
+        qdd_out[i] = z[2, i] + b0 * u_pair[i]
 
 
 def steady_covariance(qc: np.ndarray, period: float, iterations: int = 20000) -> np.ndarray:
@@ -112,7 +112,7 @@ def steady_covariance(qc: np.ndarray, period: float, iterations: int = 20000) ->
     out = np.empty((2, m))
     prev = z[4:].copy()
     for k in range(iterations):
-        step(z, p, v, dts, v, v, out, period, math.inf)
+        step(z, p, v, dts, v, v, out[0], out[1], period, math.inf)
         if k % 50 == 49:
             if np.all(np.abs(z[4:] - prev) <= 1e-13 * np.abs(z[4:]) + 1e-300):
                 break

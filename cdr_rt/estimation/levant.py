@@ -58,7 +58,7 @@ class LevantConfig:
     inertia: Vec | None = spec(None, positive(), doc="the model's inertia J per joint [kg m^2]; null = the law's Mbar")
 
 
-def levant_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
+def levant_step(z, p, q, dt, u_model, u_pair, qd_out, qdd_out, period, max_gap):
     """One discrete step per joint. z rows: z0, z1, z2, last sample; p rows: L, current (0/1), b0,
     l2 L^(1/3), l1 L^(2/3), l0 L (the gains, precomputed: a power costs more than the rest of the step)."""
     for i in range(q.shape[0]):
@@ -91,8 +91,8 @@ def levant_step(z, p, q, dt, u_model, u_pair, out, period, max_gap):
                 z[1, i] = z1 + h * (z2 + a - c2)
                 z[2, i] = z2 - h * c3
         z[3, i] = y
-        out[0, i] = z[1, i]
-        out[1, i] = z[2, i] + b0 * u_pair[i]
+        qd_out[i] = z[1, i]
+        qdd_out[i] = z[2, i] + b0 * u_pair[i]
 
 
 class LevantDifferentiator(ModelEstimator):

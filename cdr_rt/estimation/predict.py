@@ -30,16 +30,68 @@ from __future__ import annotations
 import numpy as np
 
 from cdr_rt.controllers.base import Reference
+from cdr_rt.estimation.base import compiled
+
+_F8 = np.dtype(np.float64)
 
 
-def lead_reference(ref: Reference, h: float | np.ndarray) -> Reference:
-    """The reference h seconds on, from its own derivatives (second order; ddq held)."""
-    return Reference(ref.q + h * ref.dq + (0.5 * h * h) * ref.ddq, ref.dq + h * ref.ddq, ref.ddq)
+def _ahead(x, v, a, h):
+    """x h seconds on at velocity v and acceleration a (second order: exact for a constant a)."""
+    return x + h * v + (0.5 * h * h) * a
 
 
-def predict_position(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, h: float | np.ndarray) -> np.ndarray:
-    """q h seconds on at the estimated velocity and acceleration (an observer that carries nothing)."""
-    return q + h * qd + (0.5 * h * h) * qdd
+ahead = compiled(_ahead)
+
+
+def _horizon(i, stamp, stamped, now, lead, max_lead):
+    """Seconds from joint i's sample to the instant the torque acts: now - its stamp in [0, max_lead]
+    (stamped), else the fixed lead."""
+    if not stamped:
+        return lead
+    h = now - stamp[i]
+    if h < 0.0:
+        h = 0.0
+    if h > max_lead:
+        h = max_lead
+    return h
+
+
+horizon = compiled(_horizon)
+
+
+def lead_step(q, qd, qdd, stamp, dt, rq, rdq, rddq, q_out, ref_out, lead, stamped, max_lead, now,
+              ref_lead, ref_at_h, delay, clamp, period, max_gap):
+    """The law's inputs (flat arrays): q_out the position q carried over each joint's horizon less
+    the `delay` intervals an observer has carried already (its intervals the samples' spacing dt, a
+    period across a gap or where dt is not positive; the rest floored at 0 where `clamp`), and the
+    reference's rows (q, dq, ddq) in ref_out led by ref_lead (by the horizon where ref_at_h), with
+    ddq held: the predictor over the input delay [Kwon & Pearson 1980] on TDE's model (eq 4)."""
+    for i in range(q.shape[0]):
+        h = horizon(i, stamp, stamped, now, lead, max_lead)
+        if delay:
+            c = dt[i]
+            if not (c > 0.0 and c <= max_gap):
+                c = period
+            h = h - delay * c
+            if clamp and h < 0.0:
+                h = 0.0
+        q_out[i] = ahead(q[i], qd[i], qdd[i], h)
+    for i in range(rq.shape[0]):
+        hr = horizon(i, stamp, stamped, now, lead, max_lead) if ref_at_h else ref_lead
+        ref_out[0, i] = ahead(rq[i], rdq[i], rddq[i], hr)
+        ref_out[1, i] = rdq[i] + hr * rddq[i]
+        ref_out[2, i] = rddq[i]
+
+
+def _lane(a, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """a as the kernel's flat, C-contiguous, writable float64 array over `shape` (the common case as it
+    is; another layout, dtype or a read-only array would make numba compile a second signature)."""
+    if type(a) is np.ndarray and a.shape == shape and a.dtype == _F8 and a.flags.c_contiguous and a.flags.writeable:
+        return a if len(shape) == 1 else a.reshape(-1)
+    try:
+        return np.array(np.broadcast_to(np.asarray(a, dtype=float), shape), dtype=float).reshape(-1)
+    except ValueError:
+        raise ValueError(f"predictor: {name} shaped {np.shape(a)}, expected {shape}") from None
 
 
 class LawInputs:
@@ -68,6 +120,8 @@ class LawInputs:
     carried estimate (exact for a constant acceleration). On a periodic SYNC the spacing passes
     the fixed lead only after skipped periods; there the carried estimate is kept (stepping back
     is worse under stalls: docs/accuracy.md).
+
+    The arrays returned are the predictor's own, overwritten by its next call: the law copies them in.
     """
 
     def __init__(self, lead: float, on_arrival: bool = False, max_lead: float = 0.0,
@@ -76,16 +130,22 @@ class LawInputs:
         self.ref_lead = self.lead if ref_lead is None else float(ref_lead)
         self.on_arrival = bool(on_arrival)
         self.max_lead = float(max_lead)
+        self.active = self.on_arrival or self.lead > 0.0
+        self._kernel = compiled(lead_step)
+        self._fit(0, 0)
+        self._warm()
 
-    @property
-    def active(self) -> bool:
-        return self.on_arrival or self.lead > 0.0
+    def _warm(self) -> None:
+        """Compile (or load) the kernel now with the loop's types, not in the first cycle."""
+        v = np.zeros(2)
+        self._kernel(v, v, v, v, v, v, v, v, np.zeros(2), np.zeros((3, 2)), self.lead, self.on_arrival,
+                     self.max_lead, 0.0, self.ref_lead, self.on_arrival, 1, not self.on_arrival, 1.0, 1.0)
 
-    def horizon(self, stamp: np.ndarray, now: float) -> np.ndarray | float:
-        """Seconds from each joint's sample to the instant the torque acts."""
-        if not self.on_arrival:
-            return self.lead
-        return np.clip(now - stamp, 0.0, self.max_lead)
+    def _fit(self, m: int, r: int) -> None:
+        """The outputs for m samples and a reference of r values."""
+        self._q_out = np.zeros(m)
+        self._ref_out = np.zeros((3, r))
+        self._ref_law = Reference(self._ref_out[0], self._ref_out[1], self._ref_out[2])
 
     def __call__(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, ref: Reference,
                  dt: np.ndarray | None = None, stamp: np.ndarray | None = None,
@@ -93,19 +153,40 @@ class LawInputs:
         """(q, ref) for the law; est: the estimator (None: none, the sample as it is)."""
         if not self.active:
             return q, ref
-        h = self.lead if stamp is None else self.horizon(stamp, now)
-        if not self.on_arrival:
-            h_ref: float | np.ndarray = self.ref_lead
-        else:
-            h_ref = h if t_ref is None else min(max(now - t_ref, 0.0), self.max_lead)
+        shape, rshape = np.shape(q), np.shape(ref.q)
+        none = np.zeros(int(np.prod(shape)))       # no stamps, no spacing (dt <= 0: a period)
+        q_law, ref_law = self.flat(
+            est, _lane(q, shape, "q"), _lane(qd, shape, "qd"), _lane(qdd, shape, "qdd"),
+            none if dt is None else _lane(dt, shape, "dt"), stamp is not None and self.on_arrival,
+            none if stamp is None else _lane(stamp, shape, "stamp"),
+            Reference(*(_lane(a, rshape, "ref") for a in (ref.q, ref.dq, ref.ddq))), now, t_ref)
+        if len(shape) == 1 and len(rshape) == 1:
+            return q_law, ref_law
+        return q_law.reshape(shape), Reference(*(a.reshape(rshape) for a in (ref_law.q, ref_law.dq, ref_law.ddq)))
+
+    def flat(self, est, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, dt: np.ndarray, stamped: bool,
+             stamp: np.ndarray, ref: Reference, now: float, t_ref: float | None) -> tuple[np.ndarray, Reference]:
+        """`__call__` (active) on flat float64 arrays of one size, as the control loop's record holds
+        them (stamped: the horizons from `stamp`, else the fixed lead; dt <= 0: a period), and a flat
+        reference."""
         if est is None or est.predict_from_sample:     # carries nothing past the sample: all of h from it
-            return predict_position(q, qd, qdd, h), lead_reference(ref, h_ref)
-        delay = est.torque_delay
-        if not delay:
-            return predict_position(est.q, qd, qdd, h), lead_reference(ref, h_ref)
-        # the observer's intervals: the samples' spacing, a period across a gap (carry_step)
-        carried = est.period if dt is None else np.where((dt > 0.0) & (dt <= est.max_gap), dt, est.period)
-        rest = h - delay * carried
+            src, delay, period, max_gap = q, 0, 0.0, 0.0
+        else:
+            src, delay, period, max_gap = est.position, est.torque_delay, est.period, est.max_gap
+            if src.ndim != 1:
+                src = src.reshape(-1)
+        rshape = ref.q.shape
+        if q.size != self._q_out.size or rshape[0] != self._ref_out.shape[1]:
+            self._fit(q.size, rshape[0])
         if not self.on_arrival:
-            rest = np.maximum(rest, 0.0)
-        return predict_position(est.q, qd, qdd, rest), lead_reference(ref, h_ref)
+            h_ref, at_h = self.ref_lead, False
+        elif t_ref is None:
+            h_ref, at_h = 0.0, True
+        else:
+            h_ref, at_h = min(max(now - t_ref, 0.0), self.max_lead), False
+        if at_h and rshape[0] != q.size:
+            raise ValueError(f"predictor: a reference of {rshape[0]} values led by the horizons of {q.size} samples")
+        self._kernel(src, qd, qdd, stamp, dt, _lane(ref.q, rshape, "ref.q"), _lane(ref.dq, rshape, "ref.dq"),
+                     _lane(ref.ddq, rshape, "ref.ddq"), self._q_out, self._ref_out, self.lead, stamped, self.max_lead,
+                     float(now), float(h_ref), at_h, delay, not self.on_arrival, period, max_gap)
+        return self._q_out, self._ref_law

@@ -50,19 +50,27 @@ class EstimateStage:
         self.est = make_estimator(self.cfg, period, mbar=mbar)
         self.law = self._law_inputs()
         self.last_stamp = np.full(n, -np.inf)     # stamp of the last sample fed to the estimator
-        self.extrapolated = 0                     # joint-cycles predicted instead of measured
-        self.reseeded = 0                         # joint-gaps the estimator re-seeded across
-        self._q = np.zeros(n)
-        self._flags = np.zeros(3)
+        self._counts = np.zeros(2, dtype=np.int64)   # joint-cycles extrapolated, joint-gaps re-seeded across
+        self._dt_est = np.full(n, period)         # the spacing the estimator takes (all T where uniform)
         self._prepare = _prepare
         self._warm()
+
+    @property
+    def extrapolated(self) -> int:
+        """Joint-cycles predicted instead of measured."""
+        return int(self._counts[0])
+
+    @property
+    def reseeded(self) -> int:
+        """Joint-gaps the estimator re-seeded across."""
+        return int(self._counts[1])
 
     def _warm(self) -> None:
         """Compile (or load) _prepare now with the record's own types: numba compiling in the first
         cycle holds the GIL for half a second, longer than the drives' command deadline."""
         rec = CycleRecord(self.n, self.T)
         self._prepare(rec.q_raw, rec.stamp, rec.fresh, np.full(self.n, -np.inf), rec.q, rec.qd, self.T, self.gap,
-                      np.zeros(self.n), rec.dt, rec.hold, np.zeros(3), self.min_spacing)
+                      rec.dt, np.zeros(self.n), rec.hold, np.zeros(2, dtype=np.int64), self.min_spacing)
 
     def _lagged(self, cfg: EstimationConfig) -> EstimationConfig:
         """A torque shows in the samples `torque_lag` periods after it is commanded (the drive's
@@ -99,60 +107,56 @@ class EstimateStage:
         law = self.law
         if not law.active:
             return rec.q, rec.ref
-        return law(self.est, rec.q, rec.qd, rec.qdd, rec.ref, rec.dt, rec.stamp, now, t_ref)
+        return law.flat(self.est, rec.q, rec.qd, rec.qdd, rec.dt, law.on_arrival, rec.stamp, rec.ref, now, t_ref)
 
     def update(self, rec: CycleRecord, tau_last: np.ndarray) -> None:
         finite = self._prepare(rec.q_raw, rec.stamp, rec.fresh, self.last_stamp, rec.q, rec.qd, self.T, self.gap,
-                               self._q, rec.dt, rec.hold, self._flags, self.min_spacing)
+                               rec.dt, self._dt_est, rec.hold, self._counts, self.min_spacing)
         rec.finite = finite
         if not finite:            # the safety stage faults on it; nothing to estimate from
             rec.q[:] = rec.q_raw
             return
-        extrapolated, gaps, uniform = self._flags
-        self.extrapolated += int(extrapolated)
-        self.reseeded += int(gaps)
         # the samples' own spacing where it differs from the period; the estimator re-seeds a joint
         # whose sample follows a gap longer than max_gap_periods (cdr_rt.estimation)
-        if self.est.fuses_motor:      # the motor encoder beside the sample (cdr_rt.estimation.fused)
-            self.est.observe_motor(rec.q_motor, rec.fresh)
-        qd, qdd = self.est.update(self._q, None if uniform else rec.dt, tau_last)
-        rec.q[:] = self._q
-        rec.qd[:] = qd
-        rec.qdd[:] = qdd
+        est = self.est
+        if est.fuses_motor:      # the motor encoder beside the sample (cdr_rt.estimation.fused)
+            est.observe_motor(rec.q_motor, rec.fresh)
+        est.advance(rec.q, self._dt_est, tau_last, rec.qd, rec.qdd)
 
 
 @compiled_or_plain
-def _prepare(q_raw, stamp, fresh, last_stamp, q_prev, qd_prev, T, gap, q_out, dt_out, hold_out, flags, min_spacing):
-    """Per joint: the sample to feed (a fresh one, or the prediction from the last estimate), its
-    spacing from the previous one, and whether the TDE must hold; the bookkeeping in one call."""
+def _prepare(q_raw, stamp, fresh, last_stamp, q, qd, T, gap, dt_out, dt_est, hold_out, counts, min_spacing):
+    """Per joint: the sample to feed into q (a fresh one, or the prediction from the last estimate q,
+    qd), its spacing dt_out from the previous one (dt_est: the same, or T for every joint where each
+    is within 5 % of it), whether the TDE must hold, and the counts of extrapolated joints and gaps;
+    the bookkeeping in one call. False (nothing written but hold) where a sample is not finite."""
     n = q_raw.shape[0]
     for j in range(n):
         if not math.isfinite(q_raw[j]):
             for i in range(n):
                 hold_out[i] = True
             return False
-    extrapolated = 0
-    gaps = 0
-    uniform = 1.0
+    uniform = True
     for j in range(n):
         if fresh[j]:
-            q = q_raw[j]
+            x = q_raw[j]
             dt = stamp[j] - last_stamp[j]
             last_stamp[j] = stamp[j]
         else:   # no fresh sample: predict from the last estimate (the feedback watchdog bounds how long)
-            q = q_prev[j] + qd_prev[j] * T
+            x = q[j] + qd[j] * T
             dt = T
             last_stamp[j] += T
-            extrapolated += 1
+            counts[0] += 1
         if not dt > min_spacing * T:    # a repeat (same stamp) or a burst: read at the nominal spacing
             dt = T
         is_gap = fresh[j] and dt > gap
         if is_gap:
-            gaps += 1
+            counts[1] += 1
         if abs(dt - T) > 0.05 * T:
-            uniform = 0.0
-        q_out[j] = q
+            uniform = False
+        q[j] = x
         dt_out[j] = dt
         hold_out[j] = is_gap or not fresh[j]
-    flags[0], flags[1], flags[2] = extrapolated, gaps, uniform
+    for j in range(n):
+        dt_est[j] = T if uniform else dt_out[j]
     return True

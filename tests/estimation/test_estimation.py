@@ -396,8 +396,8 @@ def test_compiled_kernel_equals_plain_python(step):
         dt = T * rng.uniform(0.5, 20, m)
         dt[:2] = T                                  # the nominal period's cached gains too
         oa, ob = np.empty((2, m)), np.empty((2, m))
-        fast(za, p, q, dt, u, u, oa, T, 10 * T)
-        plain(zb, p, q, dt, u, u, ob, T, 10 * T)
+        fast(za, p, q, dt, u, u, oa[0], oa[1], T, 10 * T)
+        plain(zb, p, q, dt, u, u, ob[0], ob[1], T, 10 * T)
         assert np.allclose(oa, ob, rtol=1e-12, atol=1e-12) and np.allclose(za, zb, rtol=1e-12, atol=1e-12)
 
 

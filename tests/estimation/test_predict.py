@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from cdr_rt.controllers.base import Reference
-from cdr_rt.estimation import EstimationConfig, KalmanConfig, make_estimator
-from cdr_rt.estimation.predict import LawInputs, lead_reference, predict_position
+from cdr_rt.estimation import EstimationConfig, KalmanConfig, compiled, make_estimator
+from cdr_rt.estimation.predict import LawInputs, lead_step
 from cdr_rt.rt.estimate import EstimateStage
 from cdr_rt.rt.record import CycleRecord
 from cdr_rt.service.launch import launch
@@ -21,11 +21,11 @@ T = 0.001
 def test_a_quadratic_reference_and_a_constant_acceleration_are_carried_exactly():
     a, v, p = np.array([2.0, -1.0]), np.array([0.3, 0.1]), np.array([0.5, -0.2])
     h = 0.0017
-    ref = lead_reference(Reference(p, v, a), h)
+    q_law, ref = LawInputs(h)(None, p, v, a, Reference(p, v, a))
     np.testing.assert_allclose(ref.q, p + v * h + 0.5 * a * h * h, rtol=0, atol=1e-15)
     np.testing.assert_allclose(ref.dq, v + a * h, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(ref.ddq, a)
-    np.testing.assert_allclose(predict_position(p, v, a, h), ref.q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(q_law, ref.q, rtol=0, atol=1e-15)
 
 
 def test_without_a_lead_the_law_sees_the_sample_itself():
@@ -39,9 +39,42 @@ def test_without_a_lead_the_law_sees_the_sample_itself():
 
 def test_on_arrival_the_horizon_runs_from_each_stamp_to_the_command_and_is_capped():
     law = LawInputs(0.0, on_arrival=True, max_lead=2 * T)
+    q, qd, qdd, ref = np.zeros(2), np.ones(2), np.zeros(2), Reference(np.zeros(2), np.ones(2), np.zeros(2))
     stamp = np.array([1.0 - 0.25 * T, 1.0 - 5 * T])      # a fresh sample, and a stale one
-    np.testing.assert_allclose(law.horizon(stamp, 1.0), [0.25 * T, 2 * T])
-    assert np.all(law.horizon(np.array([1.1, 1.1]), 1.0) == 0.0)     # a stamp after now: no lead
+    q_law, ref_law = law(None, q, qd, qdd, ref, None, stamp, 1.0)
+    np.testing.assert_allclose(q_law, [0.25 * T, 2 * T])          # at unit velocity: the horizon itself
+    np.testing.assert_allclose(ref_law.q, [0.25 * T, 2 * T])      # no t_ref: the reference over the same
+    q_law, _ = law(None, q, qd, qdd, ref, None, np.array([1.1, 1.1]), 1.0)
+    assert np.all(q_law == 0.0)                                   # a stamp after now: no lead
+
+
+def test_the_compiled_predictor_equals_plain_python_and_keeps_its_one_signature():
+    """The kernel compiled or not: the same numbers, on random horizons, spacings (gaps, non-positive)
+    and both kinds of drive; a batch (2-D) and read-only or integer inputs take the warm signature."""
+    fast = compiled(lead_step)
+    plain = getattr(fast, "py_func", lead_step)
+    rng = np.random.default_rng(3)
+    m = 6
+    for k in range(40):
+        x = [rng.normal(0, 1, m) for _ in range(6)]
+        stamp = 1.0 - T * rng.uniform(-0.5, 3.0, m)
+        dt = T * rng.uniform(-1.0, 15.0, m)
+        on_arrival, delay = bool(k % 2), k % 3
+        args = (x[0], x[1], x[2], stamp, dt, x[3], x[4], x[5])
+        outs = [(np.empty(m), np.empty((3, m))) for _ in range(2)]
+        for fn, (qo, ro) in zip((fast, plain), outs):
+            fn(*args, qo, ro, 0.0 if on_arrival else T, on_arrival, 2 * T, 1.0, 0.4 * T, k % 4 == 1, delay,
+               not on_arrival, T, 10 * T)
+        assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1]), k
+    law = LawInputs(0.0, on_arrival=True, max_lead=2 * T)
+    est = _kalman(1)
+    est.reset(np.zeros((3, 2)))
+    q = np.broadcast_to(np.array([0.1, 0.2]), (3, 2))              # read-only, a batch
+    q_law, ref_law = law(est, q, np.zeros((3, 2)), np.ones((3, 2)), Reference(np.zeros(2), [1, 2], np.zeros(2)),
+                         np.full((3, 2), T), np.full((3, 2), 1.0 - T), 1.0, 1.0)
+    assert q_law.shape == (3, 2) and ref_law.q.shape == (2,)
+    if hasattr(law._kernel, "signatures"):
+        assert len(law._kernel.signatures) == 1
 
 
 def _kalman(delay: int):
