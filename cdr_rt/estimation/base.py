@@ -2,9 +2,10 @@
 
 Each estimator's arithmetic is one scalar step function (a loop over the flattened joints),
 written so that numba (the optional `sim` extra) compiles it to machine code; without numba the
-same function runs as plain Python: the same numbers, slower. The control loop calls `update`
-once per cycle on 2 joints, a study once per period on a (batch, joints) array; both go through
-the same step, so a batch row equals the same run done alone.
+same function runs as plain Python: the same numbers, slower. The control loop calls `advance`
+once per cycle on 2 joints (its record's arrays, written in place), a study `update` once per
+period on a (batch, joints) array; both go through the same step, so a batch row equals the same
+run done alone.
 
 Conventions (one per estimator, shared here):
 - `q` is the sample of this cycle; `dt` the time since the previous one (scalar or per joint;
@@ -36,7 +37,6 @@ log = logging.getLogger(__name__)
 
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None   # the `sim` extra: compiled estimators
 _JIT: dict[Callable, Callable] = {}
-_F8 = np.dtype(np.float64)
 _WARNED = False
 
 
@@ -250,11 +250,13 @@ class KernelEstimator:
 
     # ---------------------------------------------------------------- helpers
     def _flat(self, a, name: str) -> np.ndarray:
-        if type(a) is not np.ndarray or a.dtype != np.float64 or not a.flags.c_contiguous:
-            a = np.ascontiguousarray(a, dtype=np.float64)
+        """a as the kernels' flat, C-contiguous, writable float64 array over the reset shape (a read-only
+        or strided view would make numba compile a second signature)."""
+        if type(a) is not np.ndarray or a.dtype != np.float64 or not (a.flags.c_contiguous and a.flags.writeable):
+            a = np.array(a, dtype=np.float64)
         if a.shape != self._shape:
             try:
-                a = np.ascontiguousarray(np.broadcast_to(a, self._shape))
+                a = np.array(np.broadcast_to(a, self._shape))
             except ValueError:
                 raise ValueError(f"{name} shaped {a.shape}, the estimator was reset with {self._shape}") from None
         return a.reshape(-1)

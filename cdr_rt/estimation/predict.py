@@ -175,6 +175,8 @@ class LawInputs:
             src, delay, period, max_gap = est.position, est.torque_delay, est.period, est.max_gap
             if src.ndim != 1:
                 src = src.reshape(-1)
+            if src.size != q.size:
+                raise ValueError(f"predictor: the estimator holds {src.size} positions, the samples are {q.size}")
         rshape = ref.q.shape
         if q.size != self._q_out.size or rshape[0] != self._ref_out.shape[1]:
             self._fit(q.size, rshape[0])

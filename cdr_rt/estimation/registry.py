@@ -25,8 +25,10 @@ def make_estimator(cfg: EstimationConfig, period: float, mbar: np.ndarray | None
     applied torque as an input (tau = Mbar qdd + N, eq 4); None where the law has no Mbar
     (a torque-driven observer then refuses to start, naming the key).
     Every estimator: reset(q, qd=None, qdd=None); update(q, dt=None, tau=None) -> (qd, qdd);
-    .qd, .qdd the last estimate; .q its position estimate at the current instant (the last sample
-    for `filters`; the filtered sample carried over `torque_delay` intervals for the others);
+    advance(q, dt, tau, qd_out, qdd_out), the same on flat float64 arrays written in place (the
+    control loop's); .qd, .qdd the last estimate; .position its position estimate at the current
+    instant (the last sample for `filters`; the filtered sample carried over `torque_delay`
+    intervals for the others; a view until the next update), .q a copy of it;
     .fuses_motor True where it takes the motor encoder beside the sample (`motor_encoder.fuse`:
     then observe_motor(q_motor, fresh) before each update).
     """

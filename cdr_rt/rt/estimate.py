@@ -103,7 +103,8 @@ class EstimateStage:
         """(q, reference) for the law: at the instant its torque acts where `estimation.predict` says so,
         else the sample's own (rec.q, rec.ref, which the metrics and the safety stage keep). `now` (the
         command's instant) and `t_ref` (the instant of the cycle's time rec.t, at which rec.ref is
-        sampled) are on the samples' stamp clock."""
+        sampled) are on the samples' stamp clock. The predicted arrays are the predictor's own, overwritten
+        next cycle: the law copies them in, nothing keeps them."""
         law = self.law
         if not law.active:
             return rec.q, rec.ref

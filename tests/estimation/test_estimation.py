@@ -525,3 +525,25 @@ def test_one_registry_builds_every_method_on_the_one_base():
                                             motor_encoder=MotorEncoderConfig(fuse=True)), T, mbar=np.array([0.15]))
     assert isinstance(fused, MotorFusion) and type(fused.inner) is ExtendedStateObserver
     assert fused.max_gap == fused.inner.max_gap and fused.torque_delay == 2
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_the_loops_in_place_advance_is_update(delay):
+    """`advance` (the control loop's: flat arrays, the estimate written into the record's) gives what
+    `update` returns, bit for bit, and the same position estimate, over irregular spacings and gaps."""
+    rng = np.random.default_rng(11)
+    cfgs = [("kalman", KalmanConfig(torque_input=True)), ("eso", ESOConfig(torque_input=True)),
+            ("levant", LevantConfig(torque_input=True, current=True))]
+    for name, cfg in cfgs:
+        a, b = (make_estimator(EstimationConfig(method=name, torque_delay=delay, **{name: cfg}), T,
+                               mbar=np.array([0.15, 0.09])) for _ in range(2))
+        a.reset(np.zeros(2))
+        b.reset(np.zeros(2))
+        qd_out, qdd_out = np.empty(2), np.empty(2)
+        for k in range(300):
+            q, tau = rng.normal(0, 1e-3, 2), rng.normal(0, 1, 2)
+            dt = T * rng.choice([0.5, 1.0, 1.3, 40.0], 2)
+            qd, qdd = a.update(q, dt, tau)
+            b.advance(q, dt, tau, qd_out, qdd_out)
+            assert np.array_equal(qd, qd_out) and np.array_equal(qdd, qdd_out), (name, k)
+            assert np.array_equal(a.position, b.position) and np.array_equal(a.q, b.q), (name, k)

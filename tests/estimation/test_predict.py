@@ -8,6 +8,7 @@ import pytest
 
 from cdr_rt.controllers.base import Reference
 from cdr_rt.estimation import EstimationConfig, KalmanConfig, compiled, make_estimator
+from cdr_rt.estimation.base import carry_delayed
 from cdr_rt.estimation.predict import LawInputs, lead_step
 from cdr_rt.rt.estimate import EstimateStage
 from cdr_rt.rt.record import CycleRecord
@@ -196,3 +197,22 @@ def test_the_horizon_is_measured_on_the_stamps_clock():
     same = _odrive_torques(0.0, False)
     np.testing.assert_allclose(_odrive_torques(1000.0, True), same, rtol=0, atol=1e-6)
     assert np.abs(_odrive_torques(1000.0, False) - same).max() > 1e-3
+
+
+def test_a_lockstep_run_keeps_one_signature_of_every_estimation_kernel():
+    """MIT (a torque-driven Kalman filter carried over one interval, the predictor on arrival): the
+    arrays the loop passes are those the kernels were compiled for at construction."""
+    pytest.importorskip("numba")
+    L = launch(lockstep_run("mit"))
+    try:
+        L.loop.start()
+        L.loop.begin()
+        for _ in range(200):
+            L.loop.cycle()
+        stage = L.loop.estimate
+        assert stage.est.torque_delay == 1 and stage.law.on_arrival and L.loop.safety.fault is None
+        for kernel in (stage._prepare, stage.est._step, carry_delayed, stage.law._kernel):
+            assert len(kernel.signatures) == 1, kernel
+    finally:
+        L.loop.stop()
+        L.close()
