@@ -65,8 +65,13 @@ def lead_step(q, qd, qdd, stamp, dt, rq, rdq, rddq, q_out, ref_out, lead, stampe
     the `delay` intervals an observer has carried already (its intervals the samples' spacing dt, a
     period across a gap or where dt is not positive; the rest floored at 0 where `clamp`), and the
     reference's rows (q, dq, ddq) in ref_out led by ref_lead (by the horizon where ref_at_h), with
-    ddq held: the predictor over the input delay [Kwon & Pearson 1980] on TDE's model (eq 4)."""
-    for i in range(q.shape[0]):
+    ddq held: the predictor over the input delay [Kwon & Pearson 1980] on TDE's model (eq 4).
+    False, nothing written, where the arrays' sizes do not fit together."""
+    m, r = q.shape[0], rq.shape[0]
+    if (qd.shape[0] != m or qdd.shape[0] != m or stamp.shape[0] != m or dt.shape[0] != m or q_out.shape[0] != m
+            or rdq.shape[0] != r or rddq.shape[0] != r or ref_out.shape[1] != r or (ref_at_h and r != m)):
+        return False
+    for i in range(m):
         h = horizon(i, stamp, stamped, now, lead, max_lead)
         if delay:
             c = dt[i]
@@ -76,11 +81,12 @@ def lead_step(q, qd, qdd, stamp, dt, rq, rdq, rddq, q_out, ref_out, lead, stampe
             if clamp and h < 0.0:
                 h = 0.0
         q_out[i] = ahead(q[i], qd[i], qdd[i], h)
-    for i in range(rq.shape[0]):
+    for i in range(r):
         hr = horizon(i, stamp, stamped, now, lead, max_lead) if ref_at_h else ref_lead
         ref_out[0, i] = ahead(rq[i], rdq[i], rddq[i], hr)
         ref_out[1, i] = rdq[i] + hr * rddq[i]
         ref_out[2, i] = rddq[i]
+    return True
 
 
 def _lane(a, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -175,20 +181,20 @@ class LawInputs:
             src, delay, period, max_gap = est.position, est.torque_delay, est.period, est.max_gap
             if src.ndim != 1:
                 src = src.reshape(-1)
-            if src.size != q.size:
-                raise ValueError(f"predictor: the estimator holds {src.size} positions, the samples are {q.size}")
-        rshape = ref.q.shape
-        if q.size != self._q_out.size or rshape[0] != self._ref_out.shape[1]:
-            self._fit(q.size, rshape[0])
         if not self.on_arrival:
             h_ref, at_h = self.ref_lead, False
         elif t_ref is None:
             h_ref, at_h = 0.0, True
         else:
             h_ref, at_h = min(max(now - t_ref, 0.0), self.max_lead), False
-        if at_h and rshape[0] != q.size:
-            raise ValueError(f"predictor: a reference of {rshape[0]} values led by the horizons of {q.size} samples")
-        self._kernel(src, qd, qdd, stamp, dt, _lane(ref.q, rshape, "ref.q"), _lane(ref.dq, rshape, "ref.dq"),
-                     _lane(ref.ddq, rshape, "ref.ddq"), self._q_out, self._ref_out, self.lead, stamped, self.max_lead,
-                     float(now), float(h_ref), at_h, delay, not self.on_arrival, period, max_gap)
+        rq, rdq, rddq = ref.q, ref.dq, ref.ddq
+        rshape = rq.shape
+        if q.size != self._q_out.shape[0] or rshape[0] != self._ref_out.shape[1]:
+            self._fit(q.size, rshape[0])            # the first call, or other sizes: outputs that fit them
+        if not self._kernel(src, qd, qdd, stamp, dt, _lane(rq, rshape, "ref.q"), _lane(rdq, rshape, "ref.dq"),
+                            _lane(rddq, rshape, "ref.ddq"), self._q_out, self._ref_out, self.lead, stamped,
+                            self.max_lead, float(now), float(h_ref), at_h, delay, not self.on_arrival, period, max_gap):
+            sizes = [np.size(a) for a in (q, src, qd, qdd, stamp, dt)]
+            raise ValueError(f"predictor: the samples' sizes (q, estimate, qd, qdd, stamp, dt) {sizes} and the "
+                             f"reference's {np.size(rq)}{' (led by their horizons)' if at_h else ''} do not fit")
         return self._q_out, self._ref_law

@@ -216,3 +216,17 @@ def test_a_lockstep_run_keeps_one_signature_of_every_estimation_kernel():
     finally:
         L.loop.stop()
         L.close()
+
+
+def test_arrays_that_do_not_fit_together_are_refused_not_read_past():
+    """The kernel reads and writes by index: a mis-sized input is an error naming the sizes (not a read
+    past an array's end), and a reference led by the samples' horizons must have their size."""
+    law = LawInputs(0.0, on_arrival=True, max_lead=2 * T)
+    ref = Reference(np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="do not fit"):
+        law.flat(None, np.zeros(2), np.zeros(1), np.zeros(2), np.zeros(2), True, np.zeros(2), ref, 1.0, 1.0)
+    with pytest.raises(ValueError, match="led by their horizons"):
+        law.flat(None, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), True, np.zeros(3), ref, 1.0, None)
+    q_law, _ = law.flat(None, np.zeros(3), np.ones(3), np.zeros(3), np.zeros(3), True, np.full(3, 1.0 - T), ref,
+                        1.0, 1.0)
+    np.testing.assert_allclose(q_law, T)                  # other sizes, then fitting ones: outputs refitted
