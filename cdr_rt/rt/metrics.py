@@ -73,7 +73,7 @@ class Tracking:
         Judged at the cycle's time, the wall clock's jitter in that instant would count as tracking
         error. The reference at the sample's instant is carried from the nearer of this cycle's and
         the last cycle's reference by its own derivatives (second order:
-        cdr_rt.estimation.predict.lead_reference's rule), so no reference source is asked for
+        cdr_rt.estimation.predict.lead_step's rule), so no reference source is asked for
         another instant."""
         ref = rec.ref
         worst = self._judge(rec.q, stamps, base, stamped, ref.q, ref.dq, ref.ddq, self._prev_ref,
