@@ -120,7 +120,8 @@ class _StudyLoop:
         B, n, T = self.B, self.n, self.T
         plant, ctrl, diff, traj, law, view, pending = \
             self.plant, self.ctrl, self.diff, self.traj, self.law, self.view, self.pending
-        series = {k: np.empty((K, B, n)) for k in SERIES} if self.record else {}
+        # NaN where nothing was recorded: the steps after every row of the batch diverged
+        series = {k: np.full((K, B, n), np.nan) for k in SERIES} if self.record else {}
         acc = _Metrics(B, n, K, T)
         q_meas = view(plant.measure())
         diff.reset(q_meas, view(qd0))

@@ -83,6 +83,19 @@ def test_divergence_is_detected_not_propagated(run_cfg):
     assert res.metrics[0] == simulate(runs[0], record=False).metrics[0]
 
 
+def test_a_run_that_stops_on_divergence_records_nothing_after_it(run_cfg):
+    """The series end where the run did: the steps after the cut hold NaN, never leftover memory
+    (two identical runs record identical series)."""
+    run = short(run_cfg, **{"controller.gains.mbar": 5.0})
+    a, b = simulate(run), simulate(run)
+    assert a.metrics[0]["diverged"]
+    q = a.series["q"][:, 0]
+    cut = int(np.argmax(np.isnan(q[:, 0])))
+    assert 0 < cut < len(q) and np.isnan(q[cut:]).all() and np.isfinite(q[:cut]).all()
+    for key in a.series:
+        np.testing.assert_array_equal(a.series[key], b.series[key], err_msg=key)
+
+
 def test_compare_json_and_figures(tmp_path, capsys):
     out = tmp_path / "fig"
     js = tmp_path / "m.json"
