@@ -170,7 +170,7 @@ class Safety:
                 self.trip(DRIVER_FAULT, i, str(d.fault), k, t, code=d.fault.code)
                 return
         stale = rec.stale
-        if stale.max() > timeout_cycles:
+        if max(stale.tolist()) > timeout_cycles:       # (for a few joints, cheaper than stale.max())
             j = int(np.argmax(stale))
             self.trip(STALE_FEEDBACK, j, f"no fresh frame for {stale[j]} cycles (limit {timeout_cycles})", k, t)
 

@@ -37,6 +37,7 @@ import can
 import numpy as np
 
 from cdr_rt.config.supervision import SupervisionConfig
+from cdr_rt.controllers.kernel import njit
 from drivers.busload import bus_loads, frame_bits
 from drivers.cia402 import SYNC_ID
 from drivers.watchdogs import drive_timeouts
@@ -361,7 +362,10 @@ class BusErrors(Monitor):
     def check(self, rec):
         out = []
         periodic = rec.k % SAMPLE_EVERY == 0
+        seen = self._seen
         for i, tap in enumerate(self.taps):
+            if not (periodic or tap.bus_off or tap.passive) and tap.error_frames == seen[i] and tap.io.bus is tap._bus:
+                continue                        # nothing to sample, nothing latched: nothing below acts
             tap.reopened()
             # The count is sampled when it changes (a limit latches in the cycle of the frame that
             # crosses it) and every SAMPLE_EVERY cycles: between samples it is constant, so the
@@ -534,7 +538,10 @@ class SecondMaster(Monitor):
 
 
 class DriveNumbers(Monitor):
-    """Numbers from a drive that still talks: position against its own velocity, torque against the command."""
+    """Numbers from a drive that still talks: position against its own velocity, torque against the command.
+
+    Both checks run as one compiled verdict over the joints (`_drive_numbers`) on preallocated
+    state; only a hit is put into words here."""
 
     def __init__(self, drivers: Sequence, cfg: SupervisionConfig, period: float):
         self.drivers = list(drivers)
@@ -543,111 +550,184 @@ class DriveNumbers(Monitor):
         self.cfg = cfg
         self.T = period
         self.pv_window = cfg.position_velocity_window_s
-        # plain lists: per-element access to numpy arrays costs more than these checks
-        self.pv_tol = np.radians(np.broadcast_to(np.asarray(cfg.position_velocity_tolerance_deg, float), (n,))).tolist()
-        self.tq_tol = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,)).tolist()
         self.tq_cycles = cfg.torque_mismatch_cycles
-        self._hist: list[collections.deque] = [collections.deque() for _ in range(n)]
-        self._integral = [0.0] * n
-        self._last: list[tuple[float, float, float] | None] = [None] * n   # (stamp, q, v) of the last sample
-        self.pv_worst = [0.0] * n                # largest disagreement seen [rad]
-        self.streak = [0] * n
-        self.tq_worst = [0.0] * n                # largest torque disagreement seen [N m]
-        self._tau_prev = [0.0] * n               # the torque sent two cycles ago
+        self._pv = self.pv_window is not None
+        self._window = float(self.pv_window) if self._pv else 0.0
+        self._ratio = float(cfg.torque_tolerance_ratio)
+        self._cycles = int(self.tq_cycles) if self.tq_cycles is not None else 0
+        self._st = np.zeros((n, _ST_COLUMNS))
+        self._st[:, _PV_TOL] = np.radians(np.broadcast_to(np.asarray(cfg.position_velocity_tolerance_deg, float), (n,)))
+        self._st[:, _TQ_TOL] = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,))
+        self._vel = self._st[:, _VEL]            # a view: the drives' velocities, gathered each cycle
+        self._ix = np.zeros((n, _IX_COLUMNS), dtype=np.int64)
+        # (stamp, position, velocity integral) of each joint's samples in the window, oldest at _HEAD;
+        # it grows where a window holds more samples (_grow), so no sample is ever dropped from it
+        self._ring = np.zeros((n, max(4, int(math.ceil(self._window / period)) + 4), 3))
+        self._warm()
 
-    def _reset(self) -> None:
-        for h in self._hist:
-            h.clear()
+    def _warm(self) -> None:
+        """Compile (or load from numba's cache) the verdict now, not in the first control cycle."""
         n = len(self.drivers)
-        self._last = [None] * n
-        self._integral = [0.0] * n
-        self.streak = [0] * n
-        self._tau_prev = [0.0] * n
+        z = np.zeros(n)
+        _drive_numbers(np.zeros(n, dtype=np.bool_), z, z, z, z, self._st.copy(), self._ix.copy(), self._ring.copy(),
+                       self._window, self._pv, self._ratio, self._cycles)
+
+    @property
+    def pv_worst(self) -> list[float]:
+        """Per joint, the largest disagreement seen [rad]."""
+        return self._st[:, _PV_WORST].tolist()
+
+    @property
+    def tq_worst(self) -> list[float]:
+        """Per joint, the largest torque disagreement seen [N m]."""
+        return self._st[:, _TQ_WORST].tolist()
+
+    @property
+    def streak(self) -> list[int]:
+        """Per joint, the consecutive fresh samples whose torque disagreed."""
+        return self._ix[:, _STREAK].tolist()
 
     def reset(self) -> None:
-        self._reset()
+        self._ix[:, (_COUNT, _HAS_LAST, _STREAK)] = 0
+        self._st[:, (_INTEGRAL, _TAU_PREV)] = 0.0
 
     def check(self, rec):
-        out = []
-        if self.pv_window is not None:
-            out = self._position_velocity(rec)
-        if not out and self.tq_cycles is not None:
-            out = self._torque(rec)
-        self._tau_prev = rec.tau.tolist()
-        return out
-
-    def _position_velocity(self, rec):
-        fresh = rec.fresh.tolist()
-        if not any(fresh):
+        while True:
+            if self._pv:
+                vel = self._vel
+                for i, d in enumerate(self.drivers):
+                    vel[i] = d.feedback.velocity
+            code, i = _drive_numbers(rec.fresh, rec.q_raw, rec.stamp, rec.tau_meas, rec.tau, self._st, self._ix,
+                                     self._ring, self._window, self._pv, self._ratio, self._cycles)
+            if code != _GROW:
+                break
+            self._grow()
+        if code == _NONE:
             return []
-        q_raw, stamp = rec.q_raw.tolist(), rec.stamp.tolist()
-        W = self.pv_window
-        for i, d in enumerate(self.drivers):
+        a, b, c = self._st[i, _FOUND:_FOUND + 3].tolist()
+        if code == _PV_HIT:
+            moved, integrated, span = a, b, c
+            return [(POSITION_VELOCITY_MISMATCH, i,
+                     f"position moved {math.degrees(moved):.2f} deg in {span * 1e3:.0f} ms while the drive's "
+                     f"velocity integrates to {math.degrees(integrated):.2f} deg (tolerance "
+                     f"{math.degrees(self._st[i, _PV_TOL]):.2f} deg): a frozen encoder or position register, or "
+                     f"(with a motor-side velocity) a cable that went slack",
+                     {"moved_deg": math.degrees(moved), "integrated_deg": math.degrees(integrated), "window_s": span})]
+        m, sent, tol = a, b, c
+        streak = int(self._ix[i, _STREAK])
+        return [(TORQUE_MISMATCH, i,
+                 f"the drive reports {m:.2f} N m for {streak} samples while {sent:.2f} N m is "
+                 f"commanded (tolerance {tol:.2f} N m): a drive in current limit, or one that does not "
+                 f"follow its commands", {"reported": m, "commanded": sent, "samples": streak})]
+
+    def _grow(self) -> None:
+        """Twice the ring's length, each joint's window kept in order from index 0."""
+        ring, ix = self._ring, self._ix
+        n, cap, _ = ring.shape
+        out = np.zeros((n, 2 * cap, 3))
+        for i in range(n):
+            head, count = int(ix[i, _HEAD]), int(ix[i, _COUNT])
+            out[i, :count] = ring[i, (head + np.arange(count)) % cap]
+            ix[i, _HEAD] = 0
+        self._ring = out
+
+    def status(self) -> dict:
+        st, ix = self._st, self._ix
+        return {name: {"position_velocity_worst_deg": round(math.degrees(st[i, _PV_WORST]), 4),
+                       "torque_worst_nm": round(float(st[i, _TQ_WORST]), 3), "torque_streak": int(ix[i, _STREAK])}
+                for i, name in enumerate(self.names)}
+
+
+# DriveNumbers' state, one row per joint: the columns of its float array
+_LAST_T, _LAST_V, _INTEGRAL, _PV_WORST, _PV_TOL, _TAU_PREV, _TQ_WORST, _TQ_TOL, _VEL, _FOUND = range(10)
+_ST_COLUMNS = _FOUND + 3        # a hit's three numbers: moved, integrated, span / reported, commanded, tolerance
+# ... and of its integer array: the ring's oldest entry and length, a last sample kept, the torque streak
+_HEAD, _COUNT, _HAS_LAST, _STREAK = range(4)
+_IX_COLUMNS = 4
+_NONE, _PV_HIT, _TQ_HIT, _GROW = range(4)
+
+
+@njit(cache=True)
+def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv, ratio, cycles):
+    """(verdict, joint) of DriveNumbers over the fresh samples, in joint order, the first hit ending it:
+
+    - position against velocity (pv): the trapezoidal integral of the drive's velocity over the
+      samples' own stamps, against the position's change over the last `window` seconds (the
+      oldest sample kept is the newest one at least `window` old); a gap in the stamps longer than
+      the window (or backwards) starts the window afresh. A disagreement above the tolerance: _PV_HIT.
+    - torque (cycles > 0, where pv found nothing): the reported torque against the command of last
+      cycle or the one before, tolerance plus `ratio` of the larger; `cycles` consecutive samples
+      outside it: _TQ_HIT.
+
+    _GROW (nothing changed) where a ring could overflow: the caller grows it and asks again. The
+    hit's numbers go into st[joint, _FOUND:]; the command sent becomes the previous one in any case."""
+    n = fresh.shape[0]
+    cap = ring.shape[1]
+    code, hit = _NONE, -1
+    if pv:
+        for i in range(n):
+            if fresh[i] and ix[i, _COUNT] >= cap:
+                return _GROW, i
+        slack = window * (1 - 1e-9)                 # (k T sums round)
+        for i in range(n):
             if not fresh[i]:
                 continue
-            v = d.feedback.velocity
-            q, t = q_raw[i], stamp[i]
+            v, q, t = st[i, _VEL], q_raw[i], stamp[i]
             if not (math.isfinite(v) and math.isfinite(q) and math.isfinite(t)):
                 continue
-            last = self._last[i]
-            h = self._hist[i]
-            if last is not None:
-                dt = t - last[0]
-                if dt > W or dt < 0:            # a gap: nothing to compare across it
-                    h.clear()
-                    self._integral[i] = 0.0
+            if ix[i, _HAS_LAST]:
+                dt = t - st[i, _LAST_T]
+                if dt > window or dt < 0:           # a gap: nothing to compare across it
+                    ix[i, _COUNT] = 0
+                    st[i, _INTEGRAL] = 0.0
                 elif dt > 0:
-                    self._integral[i] += 0.5 * (v + last[2]) * dt
-            self._last[i] = (t, q, v)
-            h.append((t, q, self._integral[i]))
-            while len(h) > 2 and t - h[1][0] >= W:
-                h.popleft()
-            t0, q0, i0 = h[0]
-            if t - t0 < W * (1 - 1e-9):
+                    st[i, _INTEGRAL] += 0.5 * (v + st[i, _LAST_V]) * dt
+            st[i, _LAST_T], st[i, _LAST_V] = t, v
+            ix[i, _HAS_LAST] = 1
+            head, count = ix[i, _HEAD], ix[i, _COUNT]
+            k = (head + count) % cap
+            ring[i, k, 0], ring[i, k, 1], ring[i, k, 2] = t, q, st[i, _INTEGRAL]
+            count += 1
+            while count > 2 and t - ring[i, (head + 1) % cap, 0] >= window:
+                head = (head + 1) % cap
+                count -= 1
+            ix[i, _HEAD], ix[i, _COUNT] = head, count
+            t0 = ring[i, head, 0]
+            if t - t0 < slack:
                 continue
-            moved, integrated = q - q0, self._integral[i] - i0
+            moved, integrated = q - ring[i, head, 1], st[i, _INTEGRAL] - ring[i, head, 2]
             err = abs(moved - integrated)
-            if err > self.pv_worst[i]:
-                self.pv_worst[i] = err
-            if err > self.pv_tol[i]:
-                return [(POSITION_VELOCITY_MISMATCH, i,
-                         f"position moved {math.degrees(moved):.2f} deg in {(t - t0) * 1e3:.0f} ms while the drive's "
-                         f"velocity integrates to {math.degrees(integrated):.2f} deg (tolerance "
-                         f"{math.degrees(self.pv_tol[i]):.2f} deg): a frozen encoder or position register, or (with "
-                         f"a motor-side velocity) a cable that went slack", {"moved_deg": math.degrees(moved),
-                                                                             "integrated_deg": math.degrees(integrated),
-                                                                             "window_s": t - t0})]
-        return []
-
-    def _torque(self, rec):
-        fresh, meas, sent, prev = rec.fresh.tolist(), rec.tau_meas.tolist(), rec.tau.tolist(), self._tau_prev
-        ratio = self.cfg.torque_tolerance_ratio
-        for i in range(len(self.drivers)):
-            m = meas[i]
+            if err > st[i, _PV_WORST]:
+                st[i, _PV_WORST] = err
+            if err > st[i, _PV_TOL]:
+                code, hit = _PV_HIT, i
+                st[i, _FOUND], st[i, _FOUND + 1], st[i, _FOUND + 2] = moved, integrated, t - t0
+                break
+    if code == _NONE and cycles > 0:
+        for i in range(n):
+            m = tau_meas[i]
             if not fresh[i] or not math.isfinite(m):
                 continue
             # the drive reports the torque it applied at the sample: last cycle's command, or the one
-            # before where that command missed its SYNC
-            err = min(abs(m - sent[i]), abs(m - prev[i]))
-            tol = self.tq_tol[i] + ratio * max(abs(sent[i]), abs(prev[i]))
-            if err > self.tq_worst[i]:
-                self.tq_worst[i] = err
+            # before where that command missed its SYNC (min and max as Python's, also for a NaN)
+            sent, prev = tau[i], st[i, _TAU_PREV]
+            a, b = abs(m - sent), abs(m - prev)
+            err = b if b < a else a
+            a, b = abs(sent), abs(prev)
+            tol = st[i, _TQ_TOL] + ratio * (b if b > a else a)
+            if err > st[i, _TQ_WORST]:
+                st[i, _TQ_WORST] = err
             if err <= tol:
-                self.streak[i] = 0
+                ix[i, _STREAK] = 0
                 continue
-            self.streak[i] += 1
-            if self.streak[i] >= self.tq_cycles:
-                return [(TORQUE_MISMATCH, i,
-                         f"the drive reports {m:.2f} N m for {self.streak[i]} samples while {sent[i]:.2f} N m is "
-                         f"commanded (tolerance {tol:.2f} N m): a drive in current limit, or one that does not "
-                         f"follow its commands", {"reported": float(m), "commanded": float(sent[i]),
-                                                  "samples": int(self.streak[i])})]
-        return []
-
-    def status(self) -> dict:
-        return {name: {"position_velocity_worst_deg": round(math.degrees(self.pv_worst[i]), 4),
-                       "torque_worst_nm": round(float(self.tq_worst[i]), 3), "torque_streak": int(self.streak[i])}
-                for i, name in enumerate(self.names)}
+            ix[i, _STREAK] += 1
+            if ix[i, _STREAK] >= cycles:
+                code, hit = _TQ_HIT, i
+                st[i, _FOUND], st[i, _FOUND + 1], st[i, _FOUND + 2] = m, sent, tol
+                break
+    for i in range(n):
+        st[i, _TAU_PREV] = tau[i]
+    return code, hit
 
 
 # ------------------------------------------------------------------ assembly

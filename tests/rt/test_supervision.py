@@ -2,6 +2,7 @@
 the bus spy, the simulated faults' building blocks (sim_bus.faults), and the socketcand server's
 never-blocking push."""
 
+import collections
 import json
 import math
 import socket
@@ -430,6 +431,131 @@ def test_torque_that_follows_the_command_one_sample_late_passes_a_clamped_one_la
     flaky = lambda k: 3.0 if k % 20 else 20.0          # noqa: E731
     assert feed(S.DriveNumbers(d, SupervisionConfig(position_velocity_window_s=None), T), d, [[(0.0, 0.0)]] * 500,
                 high, flaky) is None
+
+
+class _DequeDriveNumbers:
+    """DriveNumbers as it was written before its compiled verdict (a deque per joint of the samples in
+    the window): the oracle the verdict must agree with, finding for finding and number for number."""
+
+    def __init__(self, n, cfg):
+        self.cfg, self.W, self.tq_cycles = cfg, cfg.position_velocity_window_s, cfg.torque_mismatch_cycles
+        self.pv_tol = np.radians(np.broadcast_to(np.asarray(cfg.position_velocity_tolerance_deg, float), (n,))).tolist()
+        self.tq_tol = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,)).tolist()
+        self.pv_worst, self.tq_worst = [0.0] * n, [0.0] * n
+        self.reset()
+
+    def reset(self):
+        n = len(self.pv_tol)
+        self.hist, self.integral, self.last = [collections.deque() for _ in range(n)], [0.0] * n, [None] * n
+        self.streak, self.tau_prev = [0] * n, [0.0] * n
+
+    def check(self, rec, vel):
+        out = self._pv(rec, vel) if self.W is not None else []
+        if not out and self.tq_cycles is not None:
+            out = self._torque(rec)
+        self.tau_prev = rec.tau.tolist()
+        return out
+
+    def _pv(self, rec, vel):
+        W = self.W
+        for i, (fresh, q, t) in enumerate(zip(rec.fresh.tolist(), rec.q_raw.tolist(), rec.stamp.tolist())):
+            v = vel[i]
+            if not fresh or not (math.isfinite(v) and math.isfinite(q) and math.isfinite(t)):
+                continue
+            last, h = self.last[i], self.hist[i]
+            if last is not None:
+                dt = t - last[0]
+                if dt > W or dt < 0:
+                    h.clear()
+                    self.integral[i] = 0.0
+                elif dt > 0:
+                    self.integral[i] += 0.5 * (v + last[2]) * dt
+            self.last[i] = (t, q, v)
+            h.append((t, q, self.integral[i]))
+            while len(h) > 2 and t - h[1][0] >= W:
+                h.popleft()
+            t0, q0, i0 = h[0]
+            if t - t0 < W * (1 - 1e-9):
+                continue
+            moved, integrated = q - q0, self.integral[i] - i0
+            err = abs(moved - integrated)
+            self.pv_worst[i] = max(self.pv_worst[i], err)
+            if err > self.pv_tol[i]:
+                return [(S.POSITION_VELOCITY_MISMATCH, i,
+                         f"position moved {math.degrees(moved):.2f} deg in {(t - t0) * 1e3:.0f} ms while the drive's "
+                         f"velocity integrates to {math.degrees(integrated):.2f} deg (tolerance "
+                         f"{math.degrees(self.pv_tol[i]):.2f} deg): a frozen encoder or position register, or (with "
+                         f"a motor-side velocity) a cable that went slack",
+                         {"moved_deg": math.degrees(moved), "integrated_deg": math.degrees(integrated),
+                          "window_s": t - t0})]
+        return []
+
+    def _torque(self, rec):
+        fresh, meas, sent, prev = rec.fresh.tolist(), rec.tau_meas.tolist(), rec.tau.tolist(), self.tau_prev
+        for i, m in enumerate(meas):
+            if not fresh[i] or not math.isfinite(m):
+                continue
+            err = min(abs(m - sent[i]), abs(m - prev[i]))
+            tol = self.tq_tol[i] + self.cfg.torque_tolerance_ratio * max(abs(sent[i]), abs(prev[i]))
+            self.tq_worst[i] = max(self.tq_worst[i], err)
+            if err <= tol:
+                self.streak[i] = 0
+                continue
+            self.streak[i] += 1
+            if self.streak[i] >= self.tq_cycles:
+                return [(S.TORQUE_MISMATCH, i,
+                         f"the drive reports {m:.2f} N m for {self.streak[i]} samples while {sent[i]:.2f} N m is "
+                         f"commanded (tolerance {tol:.2f} N m): a drive in current limit, or one that does not "
+                         f"follow its commands", {"reported": m, "commanded": sent[i], "samples": self.streak[i]})]
+        return []
+
+
+def _samples(seed, cycles):
+    """Per cycle and joint: fresh?, the stamp's step (a period, a repeat, backwards, a gap, jitter), the
+    velocity (or not a number), a slip of the position beside what the velocity moves it (or a position
+    that is not a number), the torque reported (or none) and the one sent; runs of each, as faults come."""
+    rng = np.random.default_rng(seed)
+    steps = np.array([T, 0.0, -T, 0.02, 0.4 * T, 1.7 * T])
+    slips = np.array([0.0, 0.004, -0.004, 0.02, math.nan])
+    run = lambda p, size: np.repeat(rng.choice(len(p), size, p=p), 8)[:cycles]   # noqa: E731 - runs of 8
+    step = steps[run([0.8, 0.06, 0.02, 0.02, 0.05, 0.05], (cycles + 7) // 8)]
+    slip = slips[run([0.85, 0.05, 0.05, 0.02, 0.03], (cycles + 7) // 8)]
+    v = np.where(rng.random(cycles) < 0.05, math.nan, np.cumsum(rng.normal(0, 0.3, cycles)))
+    sent = 5 * np.sin(np.arange(cycles) * 0.01) + rng.normal(0, 0.5, cycles)
+    meas = np.where(rng.random(cycles) < 0.05, math.nan, np.roll(sent, 1) + rng.normal(0, 1.5, cycles))
+    return zip(rng.random(cycles) < 0.9, step, v, slip, meas, sent)
+
+
+@pytest.mark.parametrize("plain", [False, True], ids=["compiled", "plain"])
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_drive_numbers_find_what_the_deque_window_found(plain, seed, monkeypatch):
+    """Gaps, repeated and backward stamps, numbers that are not numbers, resets: the same findings, the
+    same worst values and streaks (the window semantics: a gap clears it, the tolerance, the streak)."""
+    if plain and hasattr(S._drive_numbers, "py_func"):
+        monkeypatch.setattr(S, "_drive_numbers", S._drive_numbers.py_func)
+    cfg = SupervisionConfig(position_velocity_window_s=None if seed == 3 else 0.01,
+                            position_velocity_tolerance_deg=(0.5, 1.0), torque_mismatch_cycles=None if seed == 2 else 3,
+                            torque_tolerance=1.0)
+    d = [Drv("a"), Drv("b")]
+    mon, ref = S.DriveNumbers(d, cfg, T), _DequeDriveNumbers(2, cfg)
+    rec, stamp, q = CycleRecord(2, T), [0.0, 0.0], [0.0, 0.0]
+    found, grown = 0, mon._ring.shape[1]
+    for k, row in enumerate(zip(*(_samples(100 * seed + i, 3000) for i in range(2)))):
+        if k % 997 == 500:
+            mon.reset()
+            ref.reset()
+        for i, (fresh, step, v, slip, meas, sent) in enumerate(row):
+            stamp[i] += step
+            q[i] += (v * step if math.isfinite(v) else 0.0) + (slip if math.isfinite(slip) else 0.0)
+            rec.fresh[i], rec.q_raw[i], rec.stamp[i] = fresh, q[i] + slip - slip, stamp[i]
+            rec.tau_meas[i], rec.tau[i] = meas, sent
+            d[i].feedback.velocity = v
+        got = mon.check(rec)
+        assert got == ref.check(rec, [x.feedback.velocity for x in d]), k
+        assert (mon.pv_worst, mon.tq_worst, mon.streak) == (ref.pv_worst, ref.tq_worst, ref.streak), k
+        found += bool(got)
+    assert found > 20                                  # the comparison saw findings of its kind
+    assert seed == 3 or mon._ring.shape[1] > grown     # and windows of more samples than the ring first held
 
 
 # ------------------------------------------------------------------ configuration
