@@ -155,24 +155,27 @@ class Safety:
         that reports a fault, a joint without a fresh sample for more than `timeout_cycles`."""
         if self.fault is not None:
             return
-        k, t = rec.k, rec.t
         for io in buses:
-            if io.broken:
-                self.trip(BUS_ERROR, None, f"bus {io.name} lost: {io.last_error}", k, t)
+            if io.broken or io.protocol_errors:
+                self._bus_fault(io, rec)
                 return
-            if io.protocol_errors:
-                d, exc = io.protocol_errors[0]
-                io.protocol_errors.clear()
-                self.trip(BAD_FEEDBACK, d.joint, str(exc), k, t)
-                return
-        for i, d in enumerate(drivers):
+        for d in drivers:
             if d.fault is not None:
-                self.trip(DRIVER_FAULT, i, str(d.fault), k, t, code=d.fault.code)
+                self.trip(DRIVER_FAULT, list(drivers).index(d), str(d.fault), rec.k, rec.t, code=d.fault.code)
                 return
         stale = rec.stale
         if max(stale.tolist()) > timeout_cycles:       # (for a few joints, cheaper than stale.max())
             j = int(np.argmax(stale))
-            self.trip(STALE_FEEDBACK, j, f"no fresh frame for {stale[j]} cycles (limit {timeout_cycles})", k, t)
+            self.trip(STALE_FEEDBACK, j, f"no fresh frame for {stale[j]} cycles (limit {timeout_cycles})",
+                      rec.k, rec.t)
+
+    def _bus_fault(self, io, rec) -> None:
+        if io.broken:
+            self.trip(BUS_ERROR, None, f"bus {io.name} lost: {io.last_error}", rec.k, rec.t)
+            return
+        d, exc = io.protocol_errors[0]
+        io.protocol_errors.clear()
+        self.trip(BAD_FEEDBACK, d.joint, str(exc), rec.k, rec.t)
 
     def check_timing(self, streak: int, fault_after: int, rec) -> None:
         """The overrun watchdog (loop.overrun_policy: fault)."""

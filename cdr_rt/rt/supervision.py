@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import math
+import operator
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -237,6 +238,7 @@ class _Window:
 
     def __init__(self, window: float, period: float, width: int):
         self.window = window
+        self._full = window * (1 - 1e-9)             # (k T sums round)
         self.ring: collections.deque = collections.deque(maxlen=max(2, int(math.ceil(window / period)) + 2))
         self.width = width
 
@@ -247,16 +249,15 @@ class _Window:
         """Record the counters at time t; return (span, increments) over the last window once it is
         full (or at once with `partial`: a count over less than the window is a lower bound of the
         count over the window, which is what a limit on counts needs)."""
-        ring = self.ring
+        ring, full = self.ring, self._full
         ring.append((t, tuple(values)))
-        t0, v0 = ring[0]
-        while len(ring) > 2 and t - ring[1][0] >= self.window * (1 - 1e-9):   # (k T sums round)
+        while len(ring) > 2 and t - ring[1][0] >= full:
             ring.popleft()
-            t0, v0 = ring[0]
+        t0, v0 = ring[0]
         span = t - t0
-        if span < self.window * (1 - 1e-9) and not partial:
+        if span < full and not partial:
             return None
-        return span, tuple(a - b for a, b in zip(values, v0))   # two numbers: no numpy call
+        return span, tuple(map(operator.sub, values, v0))   # a few numbers: no numpy call
 
 
 # ------------------------------------------------------------------ monitors
@@ -509,27 +510,35 @@ class SecondMaster(Monitor):
             if base is None:
                 self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
                 continue
-            t0, echo0, sent0 = base
-            for aid, n in tap.echo.items():
-                echoed = n - echo0.get(aid, 0)
-                allowed = tap.sent.get(aid, 0) - sent0.get(aid, 0)
-                io = tap.io
-                if aid == SYNC_ID and io.sync_task is not None and io.sync_period:
-                    allowed += int((rec.woke - t0) / io.sync_period) + 1 + self.cfg.echo_slack
-                    if io.sync_in_endpoint:      # the frames still on their way (TCP) when the count began
-                        allowed += ENDPOINT_SYNC_IN_TRANSIT
-                if echoed > allowed:
-                    where = "from the endpoint" if io.sync_in_endpoint else "from this host"
-                    self.detected = (f"bus {tap.name}: {echoed} frames with id 0x{aid:03X} {where} against "
-                                     f"{allowed} we produced (another master "
-                                     f"{'on the bus' if io.sync_in_endpoint else 'on this PC'})")
-                    self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
-                    if self.cfg.second_master_fault:
-                        return [(SECOND_MASTER, None, self.detected, {"bus": tap.name, "id": aid})]
-            if tap.io.sync_in_endpoint and rec.woke - t0 >= ENDPOINT_RECOUNT_S:
+            if tap.echo:
+                found = self._compare(i, tap, rec, base)
+                if found:
+                    return found
+            if tap.io.sync_in_endpoint and rec.woke - base[0] >= ENDPOINT_RECOUNT_S:
                 # the endpoint's timer is another crystal (a socketcand host): a count that never
                 # restarted would drift past any slack (50 ppm: 20 frames in under 7 minutes)
                 self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
+        return []
+
+    def _compare(self, i: int, tap: BusTap, rec, base: tuple) -> list:
+        """The frames of our ids that came back since the count began, against those we produced."""
+        t0, echo0, sent0 = base
+        for aid, n in tap.echo.items():
+            echoed = n - echo0.get(aid, 0)
+            allowed = tap.sent.get(aid, 0) - sent0.get(aid, 0)
+            io = tap.io
+            if aid == SYNC_ID and io.sync_task is not None and io.sync_period:
+                allowed += int((rec.woke - t0) / io.sync_period) + 1 + self.cfg.echo_slack
+                if io.sync_in_endpoint:      # the frames still on their way (TCP) when the count began
+                    allowed += ENDPOINT_SYNC_IN_TRANSIT
+            if echoed > allowed:
+                where = "from the endpoint" if io.sync_in_endpoint else "from this host"
+                self.detected = (f"bus {tap.name}: {echoed} frames with id 0x{aid:03X} {where} against "
+                                 f"{allowed} we produced (another master "
+                                 f"{'on the bus' if io.sync_in_endpoint else 'on this PC'})")
+                self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
+                if self.cfg.second_master_fault:
+                    return [(SECOND_MASTER, None, self.detected, {"bus": tap.name, "id": aid})]
         return []
 
     def status(self) -> dict:
@@ -592,33 +601,36 @@ class DriveNumbers(Monitor):
         self._st[:, (_INTEGRAL, _TAU_PREV)] = 0.0
 
     def check(self, rec):
-        while True:
-            if self._pv:
-                vel = self._vel
-                for i, d in enumerate(self.drivers):
-                    vel[i] = d.feedback.velocity
-            code, i = _drive_numbers(rec.fresh, rec.q_raw, rec.stamp, rec.tau_meas, rec.tau, self._st, self._ix,
-                                     self._ring, self._window, self._pv, self._ratio, self._cycles)
-            if code != _GROW:
-                break
-            self._grow()
+        if self._pv:
+            vel = self._vel
+            for i, d in enumerate(self.drivers):
+                vel[i] = d.feedback.velocity
+        code, i = _drive_numbers(rec.fresh, rec.q_raw, rec.stamp, rec.tau_meas, rec.tau, self._st, self._ix,
+                                 self._ring, self._window, self._pv, self._ratio, self._cycles)
         if code == _NONE:
             return []
+        if code == _GROW:
+            self._grow()
+            return self.check(rec)
+        return [self._finding(code, i)]
+
+    def _finding(self, code: int, i: int) -> tuple[str, int, str, dict]:
+        """A hit of _drive_numbers in words, from the numbers it left in st[i, _FOUND:]."""
         a, b, c = self._st[i, _FOUND:_FOUND + 3].tolist()
         if code == _PV_HIT:
             moved, integrated, span = a, b, c
-            return [(POSITION_VELOCITY_MISMATCH, i,
-                     f"position moved {math.degrees(moved):.2f} deg in {span * 1e3:.0f} ms while the drive's "
-                     f"velocity integrates to {math.degrees(integrated):.2f} deg (tolerance "
-                     f"{math.degrees(self._st[i, _PV_TOL]):.2f} deg): a frozen encoder or position register, or "
-                     f"(with a motor-side velocity) a cable that went slack",
-                     {"moved_deg": math.degrees(moved), "integrated_deg": math.degrees(integrated), "window_s": span})]
+            return (POSITION_VELOCITY_MISMATCH, i,
+                    f"position moved {math.degrees(moved):.2f} deg in {span * 1e3:.0f} ms while the drive's "
+                    f"velocity integrates to {math.degrees(integrated):.2f} deg (tolerance "
+                    f"{math.degrees(self._st[i, _PV_TOL]):.2f} deg): a frozen encoder or position register, or "
+                    f"(with a motor-side velocity) a cable that went slack",
+                    {"moved_deg": math.degrees(moved), "integrated_deg": math.degrees(integrated), "window_s": span})
         m, sent, tol = a, b, c
         streak = int(self._ix[i, _STREAK])
-        return [(TORQUE_MISMATCH, i,
-                 f"the drive reports {m:.2f} N m for {streak} samples while {sent:.2f} N m is "
-                 f"commanded (tolerance {tol:.2f} N m): a drive in current limit, or one that does not "
-                 f"follow its commands", {"reported": m, "commanded": sent, "samples": streak})]
+        return (TORQUE_MISMATCH, i,
+                f"the drive reports {m:.2f} N m for {streak} samples while {sent:.2f} N m is "
+                f"commanded (tolerance {tol:.2f} N m): a drive in current limit, or one that does not "
+                f"follow its commands", {"reported": m, "commanded": sent, "samples": streak})
 
     def _grow(self) -> None:
         """Twice the ring's length, each joint's window kept in order from index 0."""
