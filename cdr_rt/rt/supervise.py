@@ -7,6 +7,8 @@ read); writes nothing of it: a finding latches a fault on the safety stage.
 
 from __future__ import annotations
 
+from operator import methodcaller
+
 from cdr_rt.config import RunConfig
 from cdr_rt.rt.interfaces import Monitor
 from cdr_rt.rt.record import CycleRecord
@@ -28,11 +30,14 @@ class SuperviseStage:
     def check(self, rec: CycleRecord) -> None:
         safety = self.safety
         safety.check_io(self.ios, self.drivers, rec, self.timeout_cycles)
-        for monitor in self.monitors:
-            if safety.fault is not None:
-                break
-            for cause, joint, detail, values in monitor.check(rec):
-                safety.trip(cause, joint, detail, rec.k, rec.t, **values)
+        if safety.fault is None:
+            # a monitor reports by its return value (it never trips the safety stage itself): the
+            # first finding latches, and no monitor after it runs while the fault is latched
+            for found in map(methodcaller("check", rec), self.monitors):
+                if found:
+                    for cause, joint, detail, values in found:
+                        safety.trip(cause, joint, detail, rec.k, rec.t, **values)
+                    break
         if self.fault_after is not None:
             safety.check_timing(self.stats.streak, self.fault_after, rec)
 

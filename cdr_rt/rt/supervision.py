@@ -361,36 +361,39 @@ class BusErrors(Monitor):
         self._seen = [-1] * len(self.taps)
 
     def check(self, rec):
-        out = []
+        # The count is sampled when it changes (a limit latches in the cycle of the frame that
+        # crosses it) and every SAMPLE_EVERY cycles: between samples it is constant, so the
+        # increment over the window is exact; only the span (and the rate shown) is rounded up.
         periodic = rec.k % SAMPLE_EVERY == 0
-        seen = self._seen
         for i, tap in enumerate(self.taps):
-            if not (periodic or tap.bus_off or tap.passive) and tap.error_frames == seen[i] and tap.io.bus is tap._bus:
-                continue                        # nothing to sample, nothing latched: nothing below acts
-            tap.reopened()
-            # The count is sampled when it changes (a limit latches in the cycle of the frame that
-            # crosses it) and every SAMPLE_EVERY cycles: between samples it is constant, so the
-            # increment over the window is exact; only the span (and the rate shown) is rounded up.
-            got = None
-            if periodic or tap.error_frames != self._seen[i]:
-                self._seen[i] = tap.error_frames
-                got = self.windows[i].add(rec.woke, (tap.error_frames,), partial=True)
-            if got is not None and got[0] >= self.cfg.error_window_s * (1 - 1e-9):
-                self.rate[i] = got[1][0] / got[0]
-            if tap.bus_off:
-                out.append((BUS_OFF, None, f"bus {tap.name}: the interface went bus-off ({tap.last_error}); no frame "
-                            f"of ours reaches the drives, their own timeouts stop them", {"bus": tap.name}))
-            elif got is not None and self.cfg.error_frames_max is not None and got[1][0] > self.cfg.error_frames_max:
-                out.append((BUS_ERROR_RATE, None, f"bus {tap.name}: {int(got[1][0])} error frames in "
-                            f"{got[0] * 1e3:.0f} ms (limit {self.cfg.error_frames_max} in "
-                            f"{self.cfg.error_window_s * 1e3:.0f} ms); last: {tap.last_error}",
-                            {"bus": tap.name, "error_frames": int(got[1][0]), "window_s": got[0]}))
-            elif tap.passive and self.cfg.error_passive_fault:
-                out.append((BUS_ERROR_PASSIVE, None, f"bus {tap.name}: the interface is error-passive "
-                            f"({tap.last_error})", {"bus": tap.name}))
-            if out:
-                break
-        return out
+            # else nothing to sample and nothing latched: nothing in _look would act
+            if periodic or tap.bus_off or tap.passive or tap.error_frames != self._seen[i] or \
+                    tap.io.bus is not tap._bus:
+                found = self._look(i, tap, rec, periodic)
+                if found:
+                    return found
+        return []
+
+    def _look(self, i: int, tap: BusTap, rec, periodic: bool) -> list:
+        tap.reopened()
+        got = None
+        if periodic or tap.error_frames != self._seen[i]:
+            self._seen[i] = tap.error_frames
+            got = self.windows[i].add(rec.woke, (tap.error_frames,), partial=True)
+        if got is not None and got[0] >= self.cfg.error_window_s * (1 - 1e-9):
+            self.rate[i] = got[1][0] / got[0]
+        if tap.bus_off:
+            return [(BUS_OFF, None, f"bus {tap.name}: the interface went bus-off ({tap.last_error}); no frame "
+                     f"of ours reaches the drives, their own timeouts stop them", {"bus": tap.name})]
+        if got is not None and self.cfg.error_frames_max is not None and got[1][0] > self.cfg.error_frames_max:
+            return [(BUS_ERROR_RATE, None, f"bus {tap.name}: {int(got[1][0])} error frames in "
+                     f"{got[0] * 1e3:.0f} ms (limit {self.cfg.error_frames_max} in "
+                     f"{self.cfg.error_window_s * 1e3:.0f} ms); last: {tap.last_error}",
+                     {"bus": tap.name, "error_frames": int(got[1][0]), "window_s": got[0]})]
+        if tap.passive and self.cfg.error_passive_fault:
+            return [(BUS_ERROR_PASSIVE, None, f"bus {tap.name}: the interface is error-passive "
+                     f"({tap.last_error})", {"bus": tap.name})]
+        return []
 
     def status(self) -> dict:
         return {tap.name: {"error_frames": tap.error_frames, "per_s": round(self.rate[i], 1), "state": tap.state,
@@ -572,6 +575,9 @@ class DriveNumbers(Monitor):
         # (stamp, position, velocity integral) of each joint's samples in the window, oldest at _HEAD;
         # it grows where a window holds more samples (_grow), so no sample is ever dropped from it
         self._ring = np.zeros((n, max(4, int(math.ceil(self._window / period)) + 4), 3))
+        self._joints = list(enumerate(self.drivers))
+        self._rec = None
+        self._args: tuple = ()
         self._warm()
 
     def _warm(self) -> None:
@@ -603,16 +609,23 @@ class DriveNumbers(Monitor):
     def check(self, rec):
         if self._pv:
             vel = self._vel
-            for i, d in enumerate(self.drivers):
+            for i, d in self._joints:
                 vel[i] = d.feedback.velocity
-        code, i = _drive_numbers(rec.fresh, rec.q_raw, rec.stamp, rec.tau_meas, rec.tau, self._st, self._ix,
-                                 self._ring, self._window, self._pv, self._ratio, self._cycles)
+        if rec is not self._rec:
+            self._bind(rec)
+        code, i = _drive_numbers(*self._args)
         if code == _NONE:
             return []
         if code == _GROW:
             self._grow()
             return self.check(rec)
         return [self._finding(code, i)]
+
+    def _bind(self, rec) -> None:
+        """The verdict's arguments, for this record (preallocated, written in place every cycle)."""
+        self._rec = rec
+        self._args = (rec.fresh, rec.q_raw, rec.stamp, rec.tau_meas, rec.tau, self._st, self._ix, self._ring,
+                      self._window, self._pv, self._ratio, self._cycles)
 
     def _finding(self, code: int, i: int) -> tuple[str, int, str, dict]:
         """A hit of _drive_numbers in words, from the numbers it left in st[i, _FOUND:]."""
@@ -642,6 +655,7 @@ class DriveNumbers(Monitor):
             out[i, :count] = ring[i, (head + np.arange(count)) % cap]
             ix[i, _HEAD] = 0
         self._ring = out
+        self._rec = None                # the verdict's arguments name the new ring
 
     def status(self) -> dict:
         st, ix = self._st, self._ix
@@ -659,7 +673,7 @@ _IX_COLUMNS = 4
 _NONE, _PV_HIT, _TQ_HIT, _GROW = range(4)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)      # it allocates nothing: no reference counting of its arrays
 def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv, ratio, cycles):
     """(verdict, joint) of DriveNumbers over the fresh samples, in joint order, the first hit ending it:
 
