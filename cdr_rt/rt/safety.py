@@ -5,7 +5,9 @@ after an explicit reset. Pure logic: no CAN, no clock (times are arguments).
 
 Each check is written once, as a compiled verdict over the joints (numba, the `sim` extra; plain
 Python without it): the common case (all within limits) costs one call, and only a hit is
-diagnosed here into a Fault with its message.
+diagnosed here into a Fault with its message. The verdicts allocate nothing, so they are compiled
+without reference counting (`_nrt=False`): counting the arrays handed to them would cost more
+than the checks.
 """
 
 from __future__ import annotations
@@ -235,7 +237,7 @@ class Safety:
 _OK, _BAD, _POSITION, _VELOCITY, _TRACKING = range(5)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     """(verdict, joint): _OK, or the first cause in the order bad feedback (a position not finite),
     position, velocity, tracking error, each at its first joint."""
@@ -261,7 +263,7 @@ def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     return _OK, -1                      # a velocity or reference that is not a number: no verdict here
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _ref_inside(rq, soft_min, soft_max):
     for j in range(rq.shape[0]):
         if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
@@ -269,12 +271,12 @@ def _ref_inside(rq, soft_min, soft_max):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
     return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _limit(tau, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
     """-1 where a torque is not finite or beyond the fault ratio (nothing changed). Else tau clamped
     to +-tau_max and (rate) kept within dtau_max of last_tau, into tau_out and last_tau; the clamps

@@ -673,7 +673,7 @@ _IX_COLUMNS = 4
 _NONE, _PV_HIT, _TQ_HIT, _GROW = range(4)
 
 
-@njit(cache=True, _nrt=False)      # it allocates nothing: no reference counting of its arrays
+@njit(cache=True, _nrt=False)      # it allocates nothing: no reference counting of its arrays (rt.safety)
 def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv, ratio, cycles):
     """(verdict, joint) of DriveNumbers over the fresh samples, in joint order, the first hit ending it:
 
