@@ -517,7 +517,8 @@ class SecondMaster(Monitor):
                 found = self._compare(i, tap, rec, base)
                 if found:
                     return found
-            if tap.io.sync_in_endpoint and rec.woke - base[0] >= ENDPOINT_RECOUNT_S:
+            io = tap.io
+            if io.sync_task is not None and io.sync_in_endpoint and rec.woke - base[0] >= ENDPOINT_RECOUNT_S:
                 # the endpoint's timer is another crystal (a socketcand host): a count that never
                 # restarted would drift past any slack (50 ppm: 20 frames in under 7 minutes)
                 self._base[i] = (rec.woke, dict(tap.echo), dict(tap.sent))
@@ -575,7 +576,7 @@ class DriveNumbers(Monitor):
         # (stamp, position, velocity integral) of each joint's samples in the window, oldest at _HEAD;
         # it grows where a window holds more samples (_grow), so no sample is ever dropped from it
         self._ring = np.zeros((n, max(4, int(math.ceil(self._window / period)) + 4), 3))
-        self._joints = list(enumerate(self.drivers))
+        self._feedback = [(i, d.feedback) for i, d in enumerate(self.drivers)]    # (as the read stage keeps them)
         self._rec = None
         self._args: tuple = ()
         self._warm()
@@ -609,8 +610,8 @@ class DriveNumbers(Monitor):
     def check(self, rec):
         if self._pv:
             vel = self._vel
-            for i, d in self._joints:
-                vel[i] = d.feedback.velocity
+            for i, fb in self._feedback:
+                vel[i] = fb.velocity
         if rec is not self._rec:
             self._bind(rec)
         code, i = _drive_numbers(*self._args)
