@@ -5,9 +5,7 @@ after an explicit reset. Pure logic: no CAN, no clock (times are arguments).
 
 Each check is written once, as a compiled verdict over the joints (numba, the `sim` extra; plain
 Python without it): the common case (all within limits) costs one call, and only a hit is
-diagnosed here into a Fault with its message. The verdicts allocate nothing, so they are compiled
-without reference counting (`_nrt=False`): counting the arrays handed to them would cost more
-than the checks.
+diagnosed here into a Fault with its message.
 """
 
 from __future__ import annotations
@@ -236,8 +234,12 @@ class Safety:
 
 _OK, _BAD, _POSITION, _VELOCITY, _TRACKING = range(5)
 
+# A compiled verdict (cdr_rt.rt.supervision's too): cached on disk, and without reference counting,
+# as it allocates nothing and counting the arrays handed to it would cost more than the check.
+verdict = njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # numba: no counting
 
-@njit(cache=True, _nrt=False)
+
+@verdict
 def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     """(verdict, joint): _OK, or the first cause in the order bad feedback (a position not finite),
     position, velocity, tracking error, each at its first joint."""
@@ -263,7 +265,7 @@ def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     return _OK, -1                      # a velocity or reference that is not a number: no verdict here
 
 
-@njit(cache=True, _nrt=False)
+@verdict
 def _ref_inside(rq, soft_min, soft_max):
     for j in range(rq.shape[0]):
         if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
@@ -271,12 +273,12 @@ def _ref_inside(rq, soft_min, soft_max):
     return True
 
 
-@njit(cache=True, _nrt=False)
+@verdict
 def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
     return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
 
 
-@njit(cache=True, _nrt=False)
+@verdict
 def _limit(tau, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
     """-1 where a torque is not finite or beyond the fault ratio (nothing changed). Else tau clamped
     to +-tau_max and (rate) kept within dtau_max of last_tau, into tau_out and last_tau; the clamps

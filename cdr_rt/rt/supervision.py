@@ -38,7 +38,7 @@ import can
 import numpy as np
 
 from cdr_rt.config.supervision import SupervisionConfig
-from cdr_rt.controllers.kernel import njit
+from cdr_rt.rt.safety import verdict
 from drivers.busload import bus_loads, frame_bits
 from drivers.cia402 import SYNC_ID
 from drivers.watchdogs import drive_timeouts
@@ -565,7 +565,7 @@ class DriveNumbers(Monitor):
         self.pv_window = cfg.position_velocity_window_s
         self.tq_cycles = cfg.torque_mismatch_cycles
         self._pv = self.pv_window is not None
-        self._window = float(self.pv_window) if self._pv else 0.0
+        self._window = float(self.pv_window) if self.pv_window is not None else 0.0
         self._ratio = float(cfg.torque_tolerance_ratio)
         self._cycles = int(self.tq_cycles) if self.tq_cycles is not None else 0
         self._st = np.zeros((n, _ST_COLUMNS))
@@ -674,7 +674,7 @@ _IX_COLUMNS = 4
 _NONE, _PV_HIT, _TQ_HIT, _GROW = range(4)
 
 
-@njit(cache=True, _nrt=False)      # it allocates nothing: no reference counting of its arrays (rt.safety)
+@verdict
 def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv, ratio, cycles):
     """(verdict, joint) of DriveNumbers over the fresh samples, in joint order, the first hit ending it:
 
