@@ -7,8 +7,6 @@ read); writes nothing of it: a finding latches a fault on the safety stage.
 
 from __future__ import annotations
 
-from operator import methodcaller
-
 from cdr_rt.config import RunConfig
 from cdr_rt.rt.interfaces import Monitor
 from cdr_rt.rt.record import CycleRecord
@@ -33,7 +31,8 @@ class SuperviseStage:
         if safety.fault is None:
             # a monitor reports by its return value (it never trips the safety stage itself): the
             # first finding latches, and no monitor after it runs while the fault is latched
-            for found in map(methodcaller("check", rec), self.monitors):
+            for monitor in self.monitors:
+                found = monitor.check(rec)
                 if found:
                     for cause, joint, detail, values in found:
                         safety.trip(cause, joint, detail, rec.k, rec.t, **values)
