@@ -366,7 +366,7 @@ class BusErrors(Monitor):
         # increment over the window is exact; only the span (and the rate shown) is rounded up.
         periodic = rec.k % SAMPLE_EVERY == 0
         for i, tap in enumerate(self.taps):
-            # else nothing to sample and nothing latched: nothing in _look would act
+            # only a bus with something to sample, a latched state or a new interface: elsewhere _look does nothing
             if periodic or tap.bus_off or tap.passive or tap.error_frames != self._seen[i] or \
                     tap.io.bus is not tap._bus:
                 found = self._look(i, tap, rec, periodic)
