@@ -155,24 +155,27 @@ class Safety:
         that reports a fault, a joint without a fresh sample for more than `timeout_cycles`."""
         if self.fault is not None:
             return
-        k, t = rec.k, rec.t
         for io in buses:
-            if io.broken:
-                self.trip(BUS_ERROR, None, f"bus {io.name} lost: {io.last_error}", k, t)
+            if io.broken or io.protocol_errors:
+                self._bus_fault(io, rec)
                 return
-            if io.protocol_errors:
-                d, exc = io.protocol_errors[0]
-                io.protocol_errors.clear()
-                self.trip(BAD_FEEDBACK, d.joint, str(exc), k, t)
-                return
-        for i, d in enumerate(drivers):
+        for d in drivers:
             if d.fault is not None:
-                self.trip(DRIVER_FAULT, i, str(d.fault), k, t, code=d.fault.code)
+                self.trip(DRIVER_FAULT, list(drivers).index(d), str(d.fault), rec.k, rec.t, code=d.fault.code)
                 return
         stale = rec.stale
-        if stale.max() > timeout_cycles:
+        if max(stale.tolist()) > timeout_cycles:       # (for a few joints, cheaper than stale.max())
             j = int(np.argmax(stale))
-            self.trip(STALE_FEEDBACK, j, f"no fresh frame for {stale[j]} cycles (limit {timeout_cycles})", k, t)
+            self.trip(STALE_FEEDBACK, j, f"no fresh frame for {stale[j]} cycles (limit {timeout_cycles})",
+                      rec.k, rec.t)
+
+    def _bus_fault(self, io, rec) -> None:
+        if io.broken:
+            self.trip(BUS_ERROR, None, f"bus {io.name} lost: {io.last_error}", rec.k, rec.t)
+            return
+        d, exc = io.protocol_errors[0]
+        io.protocol_errors.clear()
+        self.trip(BAD_FEEDBACK, d.joint, str(exc), rec.k, rec.t)
 
     def check_timing(self, streak: int, fault_after: int, rec) -> None:
         """The overrun watchdog (loop.overrun_policy: fault)."""
@@ -231,8 +234,12 @@ class Safety:
 
 _OK, _BAD, _POSITION, _VELOCITY, _TRACKING = range(5)
 
+# A compiled verdict (cdr_rt.rt.supervision's too): cached on disk, and without reference counting,
+# as it allocates nothing and counting the arrays handed to it would cost more than the check.
+verdict = njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # numba: no counting
 
-@njit(cache=True)
+
+@verdict
 def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     """(verdict, joint): _OK, or the first cause in the order bad feedback (a position not finite),
     position, velocity, tracking error, each at its first joint."""
@@ -258,7 +265,7 @@ def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     return _OK, -1                      # a velocity or reference that is not a number: no verdict here
 
 
-@njit(cache=True)
+@verdict
 def _ref_inside(rq, soft_min, soft_max):
     for j in range(rq.shape[0]):
         if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
@@ -266,12 +273,12 @@ def _ref_inside(rq, soft_min, soft_max):
     return True
 
 
-@njit(cache=True)
+@verdict
 def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
     return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
 
 
-@njit(cache=True)
+@verdict
 def _limit(tau, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
     """-1 where a torque is not finite or beyond the fault ratio (nothing changed). Else tau clamped
     to +-tau_max and (rate) kept within dtau_max of last_tau, into tau_out and last_tau; the clamps
