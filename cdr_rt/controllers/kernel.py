@@ -30,9 +30,9 @@ except ImportError:  # pragma: no cover - exercised only without the extra
 
 
 def row_kernel(f: Any) -> Any:
-    """A law's kernel, compiled without reference counting: it allocates nothing, and counting the
-    arrays it hands to the shared helpers below would cost more than a row's arithmetic (a batch
-    of 2000 rows ~20x slower)."""
+    """A kernel that allocates nothing (a law's, a safety check's), compiled and cached without
+    reference counting: counting the arrays it hands on would cost more than its arithmetic (a
+    law's batch of 2000 rows ~20x slower, a safety check's call twice as long)."""
     return njit(cache=True, _nrt=False)(f)  # type: ignore[call-overload]  # numba: no counting
 
 

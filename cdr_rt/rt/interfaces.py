@@ -47,7 +47,9 @@ class ReferenceSource(Protocol):
 
 
 class Monitor(Protocol):
-    """A supervisor run in the safety stage every cycle (cdr_rt.rt.supervision)."""
+    """A supervisor run in the safety stage every cycle (cdr_rt.rt.supervision). It reports by its
+    return value and never trips the safety stage itself: the first finding latches, and no monitor
+    after it runs in that cycle."""
 
     def check(self, rec: CycleRecord) -> list[tuple[str, int | str | None, str, dict]]: ...
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from cdr_rt.controllers import Controller, Reference
-from cdr_rt.controllers.kernel import HAVE_NUMBA, njit
+from cdr_rt.controllers.kernel import HAVE_NUMBA, row_kernel
 
 log = logging.getLogger(__name__)
 
@@ -234,9 +234,8 @@ class Safety:
 
 _OK, _BAD, _POSITION, _VELOCITY, _TRACKING = range(5)
 
-# A compiled verdict (cdr_rt.rt.supervision's too): cached on disk, and without reference counting,
-# as it allocates nothing and counting the arrays handed to it would cost more than the check.
-verdict = njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # numba: no counting
+# A compiled verdict (cdr_rt.rt.supervision's too) allocates nothing: compiled as a law's kernel is
+verdict = row_kernel
 
 
 @verdict

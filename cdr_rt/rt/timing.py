@@ -206,6 +206,7 @@ class LoopStats:
         # compile (or load) the recording now, not in the first cycle
         _add_cycle(np.zeros_like(self._counts), np.zeros_like(self._acc), 1e-6, 1e-6, 1e-6, 3e-6, 0.0,
                    self._log_lo, self._scale)
+        _add(np.zeros_like(self._counts[0]), np.zeros(3), 1e-6, self._log_lo, self._scale)
         self.cycles = 0
         self.overruns = 0
         self.skipped = 0
