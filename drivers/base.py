@@ -302,7 +302,10 @@ class Driver(ABC):
 
 
 def message(arb_id: int, data: Iterable[int] | bytes = b"") -> can.Message:
-    return can.Message(arbitration_id=arb_id, data=bytes(data), is_extended_id=False)
+    """A standard-id data frame. Always a new Message: a CAN log keeps each frame it is handed
+    (drivers.bus_io.BusIO.taps) while the next cycle's is built. Its data goes in as the bytearray
+    python-can keeps (it would copy anything else), which skips the constructor's conversion."""
+    return can.Message(arbitration_id=arb_id, data=bytearray(data), is_extended_id=False)
 
 
 def torque_issue(lim: Any, most: float, why: str) -> list[tuple[str, str]]:

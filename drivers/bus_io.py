@@ -59,28 +59,42 @@ class BusIO:
         self.periodic_taps: list[Callable[[can.Message], None]] = []
 
     def drain(self, now: float, limit: int = 1000) -> int:
-        """Dispatch every waiting frame to its driver; never blocks."""
+        """Dispatch every waiting frame to its driver; never blocks (receive, in one loop)."""
         n = 0
-        while n < limit and self.receive(0.0, now):
+        if self.broken:
+            return n
+        recv, dispatch = self.bus.recv, self.dispatch
+        while n < limit:
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:
+                self._recv_failed(exc)
+                return n
+            if msg is None:
+                return n
+            dispatch(msg, now)
             n += 1
         return n
 
     def receive(self, timeout: float, now: float) -> bool:
         """Wait up to `timeout` for one frame and dispatch it. Every read of the bus goes through
-        here: a bus that fails (a socketcand server reset by peer, an interface gone down) marks
-        the bus broken, which the loop turns into a fault, instead of raising into the cycle."""
+        here (or drain): a bus that fails (a socketcand server reset by peer, an interface gone
+        down) marks the bus broken, which the loop turns into a fault, instead of raising into the cycle."""
         if self.broken:
             return False
         try:
             msg = self.bus.recv(timeout)
         except (can.CanError, OSError) as exc:
-            self.broken = True
-            self.last_error = f"{type(exc).__name__}: {exc}"
+            self._recv_failed(exc)
             return False
         if msg is None:
             return False
         self.dispatch(msg, now)
         return True
+
+    def _recv_failed(self, exc: Exception) -> None:
+        self.broken = True
+        self.last_error = f"{type(exc).__name__}: {exc}"
 
     def dispatch(self, msg: can.Message, now: float) -> None:
         self.received += 1
@@ -102,9 +116,10 @@ class BusIO:
     def send(self, msgs: Iterable[can.Message]) -> bool:
         """Every frame is stamped (seconds since the epoch) as it is handed to the bus, before the
         answer it may cause exists; a bus that stamps its frames itself (cdr_sim) overwrites it."""
+        if type(msgs) is not list:
+            msgs = list(msgs)
         taps = self.taps
         if taps:
-            msgs = list(msgs)
             now = time.time()
             for m in msgs:
                 m.timestamp = now
@@ -112,7 +127,6 @@ class BusIO:
         # up on the class, so a wrapper that forwards attributes (a spy, a logger) still sees each send
         many = getattr(type(self.bus), "send_many", None)
         if many is not None:
-            msgs = list(msgs)
             try:
                 many(self.bus, msgs)
             except (can.CanError, OSError) as exc:

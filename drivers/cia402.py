@@ -109,25 +109,30 @@ def emcy_reason(code: int) -> str:
 
 # ---------------------------------------------------------------- codec (shared with the twin)
 
+_RPDO1 = struct.Struct("<Hh")             # controlword, target torque
+_TPDO1 = struct.Struct("<Hih")            # statusword, position, torque actual
+_I32 = struct.Struct("<i")                # TPDO2's velocity, TPDO3's other encoder
+
+
 def encode_rpdo1(controlword: int, torque_permille: int) -> bytes:
-    return struct.pack("<Hh", controlword & 0xFFFF, max(-32768, min(32767, int(torque_permille))))
+    return _RPDO1.pack(controlword & 0xFFFF, max(-32768, min(32767, int(torque_permille))))
 
 
-def decode_rpdo1(data: bytes) -> tuple[int, int]:
+def decode_rpdo1(data: bytes | bytearray) -> tuple[int, int]:
     if len(data) != 4:
         raise ProtocolError(f"RPDO1 must be 4 bytes, got {len(data)}")
-    return struct.unpack("<Hh", data)
+    return _RPDO1.unpack(data)
 
 
 def encode_tpdo1(statusword: int, position: int, torque_permille: int) -> bytes:
     pos = max(-(1 << 31), min((1 << 31) - 1, int(position)))
-    return struct.pack("<Hih", statusword & 0xFFFF, pos, max(-32768, min(32767, int(torque_permille))))
+    return _TPDO1.pack(statusword & 0xFFFF, pos, max(-32768, min(32767, int(torque_permille))))
 
 
-def decode_tpdo1(data: bytes) -> tuple[int, int, int]:
+def decode_tpdo1(data: bytes | bytearray) -> tuple[int, int, int]:
     if len(data) != 8:
         raise ProtocolError(f"TPDO1 must be 8 bytes, got {len(data)}")
-    return struct.unpack("<Hih", data)
+    return _TPDO1.unpack(data)
 
 
 def _mapping(obj: tuple[int, int], bits: int) -> int:
@@ -271,32 +276,34 @@ class Cia402Driver(Driver):
 
     def handle(self, msg: can.Message, now: float) -> None:
         cob = msg.arbitration_id - self.node_id
-        data = bytes(msg.data)
+        data = msg.data
         try:
             if cob == TPDO1:
                 sw, pos, trq = decode_tpdo1(data)
-                if msg.timestamp and msg.timestamp < self.feedback.sample_time:
+                ts = msg.timestamp
+                fb = self.feedback
+                if ts and ts < fb.sample_time:
                     self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
                     return
                 self._status(sw)
-                fb = self.feedback
-                fb.position = self.units.joint_angle(pos * self.rad_per_count)
+                u = self.units
+                fb.position = u.joint_angle(pos * self.rad_per_count)
                 if self.position_is_motor:
                     fb.motor_position = fb.position
                     fb.motor_stamp = fb.sample_time
-                fb.torque = self.units.joint_torque(trq / 1000.0 * self.rated)
+                fb.torque = u.joint_torque(trq / 1000.0 * self.rated)
                 fb.stamp = now
-                fb.sample_time = msg.timestamp or now
+                fb.sample_time = ts or now
                 fb.frames += 1
             elif cob == TPDO2:
                 if len(data) != 4:
                     raise ProtocolError(f"TPDO2 must be 4 bytes, got {len(data)}")
-                (vel,) = struct.unpack("<i", data)
+                (vel,) = _I32.unpack(data)
                 self.feedback.velocity = self.units.joint_velocity(vel * self.vel_scale)
             elif cob == TPDO3 and self.other_mapped:
                 if len(data) != 4:
                     raise ProtocolError(f"TPDO3 must be 4 bytes, got {len(data)}")
-                (other,) = struct.unpack("<i", data)
+                (other,) = _I32.unpack(data)
                 if not self.position_is_motor:        # the joint's position is TPDO1's; this is the motor's
                     fb = self.feedback
                     fb.motor_position = self.units.joint_angle(other * self.rad_per_count)
@@ -322,8 +329,8 @@ class Cia402Driver(Driver):
                 elif self.enabled and st != 0x05:
                     self._fault(0x10001, f"drive left OPERATIONAL (NMT state {self.nmt_state})")
             elif cob == SDO_TX:
-                self.sdo_replies.append(decode_sdo_response(data))
-                self.sdo_last = data
+                self.sdo_replies.append(decode_sdo_response(bytes(data)))
+                self.sdo_last = bytes(data)
         except ProtocolError as exc:
             self.frames_rejected += 1
             raise ProtocolError(f"{self.joint}: {exc}", msg.arbitration_id, data) from None

@@ -64,11 +64,22 @@ TRANSITIONS: dict[tuple[str, str], tuple[str, str]] = {
 TORQUE_STATES = (OPERATION_ENABLED,)     # CST: only here does the drive produce torque
 
 
-def sw_state(statusword: int) -> str:
+def _decode_state(statusword: int) -> str:
     for mask, value, name in SW_STATES:
         if statusword & mask == value:
             return name
     return UNKNOWN
+
+
+_STATE_BITS = 0x6F                                     # every mask of SW_STATES is within these bits
+assert all(mask & ~_STATE_BITS == 0 for mask, _, _ in SW_STATES)
+_STATE_OF = tuple(_decode_state(bits) for bits in range(_STATE_BITS + 1))
+
+
+def sw_state(statusword: int) -> str:
+    """The state a statusword shows (SW_STATES, first match; UNKNOWN if none), by table: the driver
+    decodes one per cycle and joint."""
+    return _STATE_OF[statusword & _STATE_BITS]
 
 
 def decode_command(controlword: int, previous: int = 0) -> str | None:

@@ -36,10 +36,15 @@ ERRORS = {0: "no fault", 1: "motor over-temperature", 2: "over-current", 3: "ove
           5: "encoder fault", 6: "MOSFET over-temperature", 7: "motor locked"}
 
 
+def _code(x: float, lo: float, hi: float, span: float, full: int) -> int:
+    """float_to_uint with its range's constants at hand (span = hi - lo, full = 2^bits - 1)."""
+    return int((min(max(x, lo), hi) - lo) * full / span)
+
+
 def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
-    """The firmware's encoding: truncation of (x - lo) * (2^bits - 1) / (hi - lo); clamped here."""
-    x = min(max(x, lo), hi)
-    return int((x - lo) * ((1 << bits) - 1) / (hi - lo))
+    """The firmware's encoding: truncation of (x - lo) * (2^bits - 1) / (hi - lo); clamped here.
+    A NaN raises ValueError (int of NaN): no frame carries one."""
+    return _code(x, lo, hi, hi - lo, (1 << bits) - 1)
 
 
 def uint_to_float(u: float, lo: float, hi: float, bits: int) -> float:
@@ -53,59 +58,64 @@ def code_centre(u: int, lo: float, hi: float, bits: int) -> float:
 
 
 class Ranges:
+    """A motor model's ranges, with each field's (lo, hi, hi - lo) worked out once for the codec
+    (the same numbers float_to_uint and uint_to_float compute from lo and hi on every call)."""
+
+    __slots__ = ("p", "v", "t", "kp", "kd", "pf", "vf", "tf", "kpf", "kdf")
+
     def __init__(self, p_max: float, v_max: float, t_max: float, kp_max: float = 500.0, kd_max: float = 5.0):
         self.p, self.v, self.t, self.kp, self.kd = p_max, v_max, t_max, kp_max, kd_max
+        self.pf = (-p_max, p_max, p_max - -p_max)
+        self.vf = (-v_max, v_max, v_max - -v_max)
+        self.tf = (-t_max, t_max, t_max - -t_max)
+        self.kpf = (0.0, kp_max, kp_max - 0.0)
+        self.kdf = (0.0, kd_max, kd_max - 0.0)
 
 
 def pack_command(p: float, v: float, kp: float, kd: float, t: float, r: Ranges) -> bytes:
     """Encode a command; the position code is capped at 0xFFFE so no command aliases a magic frame."""
-    pu = min(float_to_uint(p, -r.p, r.p, 16), 0xFFFE)
-    vu = float_to_uint(v, -r.v, r.v, 12)
-    kpu = float_to_uint(kp, 0.0, r.kp, 12)
-    kdu = float_to_uint(kd, 0.0, r.kd, 12)
-    tu = float_to_uint(t, -r.t, r.t, 12)
-    return bytes([pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (kpu >> 8), kpu & 0xFF,
-                  kdu >> 4, ((kdu & 0xF) << 4) | (tu >> 8), tu & 0xFF])
+    pu = min(_code(p, *r.pf, 0xFFFF), 0xFFFE)
+    vu = _code(v, *r.vf, 0xFFF)
+    kpu = _code(kp, *r.kpf, 0xFFF)
+    kdu = _code(kd, *r.kdf, 0xFFF)
+    tu = _code(t, *r.tf, 0xFFF)
+    return (pu << 48 | vu << 36 | kpu << 24 | kdu << 12 | tu).to_bytes(8, "big")
 
 
 def unpack_command(data: bytes, r: Ranges) -> tuple[float, float, float, float, float]:
     if len(data) != 8:
         raise ProtocolError(f"MIT command must be 8 bytes, got {len(data)}")
-    d = data
-    pu = (d[0] << 8) | d[1]
-    vu = (d[2] << 4) | (d[3] >> 4)
-    kpu = ((d[3] & 0xF) << 8) | d[4]
-    kdu = (d[5] << 4) | (d[6] >> 4)
-    tu = ((d[6] & 0xF) << 8) | d[7]
-    return (uint_to_float(pu, -r.p, r.p, 16), uint_to_float(vu, -r.v, r.v, 12), uint_to_float(kpu, 0, r.kp, 12),
-            uint_to_float(kdu, 0, r.kd, 12), uint_to_float(tu, -r.t, r.t, 12))
+    w = int.from_bytes(data, "big")
+    (plo, _, ps), (vlo, _, vs), (kplo, _, kps), (kdlo, _, kds), (tlo, _, ts) = r.pf, r.vf, r.kpf, r.kdf, r.tf
+    return ((w >> 48) * ps / 0xFFFF + plo, (w >> 36 & 0xFFF) * vs / 0xFFF + vlo,
+            (w >> 24 & 0xFFF) * kps / 0xFFF + kplo, (w >> 12 & 0xFFF) * kds / 0xFFF + kdlo,
+            (w & 0xFFF) * ts / 0xFFF + tlo)
 
 
 def pack_reply(motor_id: int, p: float, v: float, t: float, r: Ranges, temperature: int | None = None,
                error: int | None = None) -> bytes:
-    pu = float_to_uint(p, -r.p, r.p, 16)
-    vu = float_to_uint(v, -r.v, r.v, 12)
-    tu = float_to_uint(t, -r.t, r.t, 12)
-    out = bytes([motor_id & 0xFF, pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (tu >> 8), tu & 0xFF])
-    if error is not None:
-        out += bytes([(temperature if temperature is not None else 40) & 0xFF, error & 0xFF])
-    return out
+    w = (motor_id & 0xFF) << 40 | _code(p, *r.pf, 0xFFFF) << 24 | _code(v, *r.vf, 0xFFF) << 12 | _code(t, *r.tf, 0xFFF)
+    if error is None:
+        return w.to_bytes(6, "big")
+    return (w << 16 | ((temperature if temperature is not None else 40) & 0xFF) << 8 | error & 0xFF).to_bytes(8, "big")
 
 
-def unpack_reply(data: bytes, r: Ranges) -> tuple[int, float, float, float, int | None, int | None]:
+def unpack_reply(data: bytes | bytearray, r: Ranges) -> tuple[int, float, float, float, int | None, int | None]:
     """-> (motor id, position, velocity, torque, temperature byte or None, error code or None).
 
-    The firmware truncates each value to its code; each is decoded at its code's centre."""
-    if len(data) not in (6, 8):
-        raise ProtocolError(f"MIT reply must be 6 or 8 bytes, got {len(data)}")
-    d = data
-    pu = (d[1] << 8) | d[2]
-    vu = (d[3] << 4) | (d[4] >> 4)
-    tu = ((d[4] & 0xF) << 8) | d[5]
-    temp = d[6] if len(d) == 8 else None
-    err = d[7] if len(d) == 8 else None
-    return (d[0], code_centre(pu, -r.p, r.p, 16), code_centre(vu, -r.v, r.v, 12),
-            code_centre(tu, -r.t, r.t, 12), temp, err)
+    The firmware truncates each value to its code; each is decoded at its code's centre (code_centre)."""
+    n = len(data)
+    if n == 8:
+        temp, err = data[6], data[7]
+    elif n == 6:
+        temp = err = None
+    else:
+        raise ProtocolError(f"MIT reply must be 6 or 8 bytes, got {n}")
+    w = int.from_bytes(data[1:6], "big")
+    (plo, phi, ps), (vlo, vhi, vs), (tlo, thi, ts) = r.pf, r.vf, r.tf
+    return (data[0], min(((w >> 24) + 0.5) * ps / 0xFFFF + plo, phi),
+            min(((w >> 12 & 0xFFF) + 0.5) * vs / 0xFFF + vlo, vhi),
+            min(((w & 0xFFF) + 0.5) * ts / 0xFFF + tlo, thi), temp, err)
 
 
 class MitDriver(Driver):
@@ -133,6 +143,8 @@ class MitDriver(Driver):
         o = cfg.mit
         self.r = Ranges(o.p_max, o.v_max, o.t_max, o.kp_max, o.kd_max)
         self.host_id = o.host_id
+        # the cyclic torque command: p = v = Kp = Kd = 0, so only the torque's 12 bits change
+        self._command_head = int.from_bytes(pack_command(0.0, 0.0, 0.0, 0.0, 0.0, self.r), "big") & ~0xFFF
         self._raw_last: float | None = None
         self._turns = 0
         self.replies = 0
@@ -147,29 +159,32 @@ class MitDriver(Driver):
                 and msg.data[0] == self.node_id)
 
     def handle(self, msg: can.Message, now: float) -> None:
-        if msg.timestamp and msg.timestamp < self.feedback.sample_time:
+        ts = msg.timestamp
+        fb = self.feedback
+        if ts and ts < fb.sample_time:
             self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
             return
         try:
-            _, p, v, t, temp, err = unpack_reply(bytes(msg.data), self.r)
+            _, p, v, t, temp, err = unpack_reply(msg.data, self.r)
         except ProtocolError as exc:
             self.frames_rejected += 1
             raise ProtocolError(f"{self.joint}: {exc}", msg.arbitration_id, msg.data) from None
         # Unwrap across +-P_MAX: a jump of more than P_MAX between replies is a wrap.
+        p_max = self.r.p
         if self._raw_last is not None:
             d = p - self._raw_last
-            if d > self.r.p:
+            if d > p_max:
                 self._turns -= 1
-            elif d < -self.r.p:
+            elif d < -p_max:
                 self._turns += 1
         self._raw_last = p
-        motor = p + self._turns * 2 * self.r.p
-        fb = self.feedback
-        fb.position = self.units.joint_angle(motor)
-        fb.velocity = self.units.joint_velocity(v)
-        fb.torque = self.units.joint_torque(t)
+        motor = p + self._turns * 2 * p_max
+        u = self.units
+        fb.position = u.joint_angle(motor)
+        fb.velocity = u.joint_velocity(v)
+        fb.torque = u.joint_torque(t)
         fb.stamp = now
-        fb.sample_time = msg.timestamp or now
+        fb.sample_time = ts or now
         fb.frames += 1
         self.replies += 1
         self.temperature = temp
@@ -177,7 +192,9 @@ class MitDriver(Driver):
             self._fault(err, f"error byte {err}: {ERRORS.get(err, 'unknown error')}")
 
     def command(self, tau: float) -> list[can.Message]:
-        return [message(self.node_id, pack_command(0.0, 0.0, 0.0, 0.0, self.units.motor_torque(tau), self.r))]
+        """pack_command(0, 0, 0, 0, motor torque), its constant fields packed once."""
+        tu = _code(self.units.motor_torque(tau), *self.r.tf, 0xFFF)
+        return [message(self.node_id, (self._command_head | tu).to_bytes(8, "big"))]
 
     def zero_command(self) -> list[can.Message]:
         return [message(self.node_id, pack_command(0.0, 0.0, 0.0, 0.0, 0.0, self.r))]

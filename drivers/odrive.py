@@ -88,14 +88,18 @@ def decode_heartbeat(data: bytes) -> tuple[int, int]:
     return err, state
 
 
+_F32X2 = struct.Struct("<ff")
+_TORQUE = struct.Struct("<f4x")           # Set_Input_Torque: the f32, zero-padded to its DBC length 8
+
+
 def encode_f32x2(a: float, b: float) -> bytes:
-    return struct.pack("<ff", a, b)
+    return _F32X2.pack(a, b)
 
 
-def decode_f32x2(data: bytes, what: str) -> tuple[float, float]:
+def decode_f32x2(data: bytes | bytearray, what: str) -> tuple[float, float]:
     if len(data) != 8:
         raise ProtocolError(f"{what} must be 8 bytes, got {len(data)}")
-    a, b = struct.unpack("<ff", data)
+    a, b = _F32X2.unpack(data)
     if not (math.isfinite(a) and math.isfinite(b)):
         raise ProtocolError(f"{what} is not finite ({a}, {b})")
     return a, b
@@ -107,7 +111,7 @@ def pad(data: bytes, cmd: int) -> bytes:
 
 
 def encode_input_torque(torque: float) -> bytes:
-    return pad(struct.pack("<f", torque), SET_INPUT_TORQUE)
+    return _TORQUE.pack(torque)
 
 
 def decode_input_torque(data: bytes) -> float:
@@ -212,10 +216,23 @@ class OdriveDriver(Driver):
         return msg.arbitration_id in self.ids and not msg.is_extended_id and not msg.is_remote_frame
 
     def handle(self, msg: can.Message, now: float) -> None:
-        _, cmd = split_id(msg.arbitration_id)
-        data = bytes(msg.data)
+        cmd = msg.arbitration_id & 0x1F               # split_id's command
+        data = msg.data
         try:
-            if cmd == HEARTBEAT:
+            if cmd == GET_ENCODER_ESTIMATES:
+                pos, vel = decode_f32x2(data, "encoder estimates")
+                ts = msg.timestamp
+                fb = self.feedback
+                if ts and ts < fb.sample_time:
+                    self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
+                    return
+                u = self.units
+                fb.position = u.joint_angle(pos * TWO_PI)
+                fb.velocity = u.joint_velocity(vel * TWO_PI)
+                fb.stamp = now
+                fb.sample_time = ts or now
+                fb.frames += 1
+            elif cmd == HEARTBEAT:
                 err, state = decode_heartbeat(data)
                 self.axis_error, self.axis_state = err, state
                 self.heartbeats += 1
@@ -225,22 +242,11 @@ class OdriveDriver(Driver):
                 elif self.enabled and state != AXIS_CLOSED_LOOP:
                     self._fault(0x100000000 | state,
                                 f"axis left CLOSED_LOOP_CONTROL (state {AXIS_STATES.get(state, state)})")
-            elif cmd == GET_ENCODER_ESTIMATES:
-                pos, vel = decode_f32x2(data, "encoder estimates")
-                if msg.timestamp and msg.timestamp < self.feedback.sample_time:
-                    self.out_of_order += 1      # older than what we have (a gateway reordered): ignore
-                    return
-                fb = self.feedback
-                fb.position = self.units.joint_angle(pos * TWO_PI)
-                fb.velocity = self.units.joint_velocity(vel * TWO_PI)
-                fb.stamp = now
-                fb.sample_time = msg.timestamp or now
-                fb.frames += 1
             elif cmd == TX_SDO:
-                _, endpoint, value = decode_sdo(data)
+                _, endpoint, value = decode_sdo(bytes(data))
                 self.sdo_values[endpoint] = value
             elif cmd == GET_VERSION:
-                self.version = decode_version(data)
+                self.version = decode_version(bytes(data))
         except ProtocolError as exc:
             self.frames_rejected += 1
             raise ProtocolError(f"{self.joint}: {exc}", msg.arbitration_id, data) from None

@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterable
 
 import can
 
-from .base import BringupError, Driver
+from .base import BringupError, Driver, HostHeartbeat
 from .bus_io import BusIO
 from .watchdogs import host_heartbeats
 
@@ -50,6 +50,7 @@ class Session:
         self.timeout = timeout
         self._armed: list[Driver] = []
         self._heartbeat_due: dict[tuple[str, int], float] = {}
+        self._heartbeats: list[tuple[tuple[str, int], BusIO, HostHeartbeat]] | None = None
 
     def io_of(self, d: Driver) -> BusIO:
         for io in self.buses.values():
@@ -90,16 +91,29 @@ class Session:
             self.io_of(d).send(d.keepalive())
         self.send_heartbeats()
 
+    def heartbeats(self) -> list[tuple[tuple[str, int], BusIO, HostHeartbeat]]:
+        """(bus name and frame id, bus, heartbeat) of every heartbeat the drives consume, worked out
+        once: the drives' configuration does not change while they run."""
+        if self._heartbeats is None:
+            self._heartbeats = [((name, hb.frame.arbitration_id), io, hb)
+                                for name, io in self.buses.items() for hb in host_heartbeats(io.drivers)]
+        return self._heartbeats
+
     def send_heartbeats(self, force: bool = False) -> None:
         """The master's heartbeats the drives consume, each when its period is due (the control loop
-        sends them between bring-ups; a session waiting on the wall clock must not go quiet)."""
+        sends them between bring-ups; a session waiting on the wall clock must not go quiet). Each
+        goes out as a new Message: a CAN log keeps the one it was handed."""
+        plan = self.heartbeats()
+        if not plan:
+            return
         now = self.clock.now()
-        for name, io in self.buses.items():
-            for hb in host_heartbeats(io.drivers):
-                key = (name, hb.frame.arbitration_id)
-                if force or now >= self._heartbeat_due.get(key, -math.inf):
-                    io.send([hb.frame])
-                    self._heartbeat_due[key] = now + hb.period
+        due = self._heartbeat_due
+        for key, io, hb in plan:
+            if force or now >= due.get(key, -math.inf):
+                f = hb.frame
+                io.send([can.Message(arbitration_id=f.arbitration_id, data=bytearray(f.data),
+                                     is_extended_id=f.is_extended_id, is_remote_frame=f.is_remote_frame, dlc=f.dlc)])
+                due[key] = now + hb.period
 
     def sdo(self, d: Driver, index: int, sub: int, value: int | None = None, size: int = 4) -> int | None:
         """An SDO read (value None) or write on a drive that has an SDO server (CiA 402)."""

@@ -30,7 +30,8 @@ class Reader:
         self.drivers = list(drivers)
         self.clock = clock
         self.read_wait = read_wait            # [s] after the deadline
-        self.frames_seen = np.zeros(len(self.drivers), dtype=np.int64)
+        self.frames_seen = [0] * len(self.drivers)        # each joint's Feedback.frames at its last fresh sample
+        self._joints = [(i, d, d.feedback) for i, d in enumerate(self.drivers)]
         # drivers whose motor encoder comes in a frame of its own, after the position's (CiA 402's TPDO3:
         # on the wire behind every joint's TPDO1 by its higher COB-ID): a fresh sample waits for it too
         self._motor_frames = [(i, d.feedback) for i, d in enumerate(self.drivers) if d.feedback.motor_expected]
@@ -89,8 +90,8 @@ class Reader:
 
     def _all_fresh(self) -> bool:
         seen = self.frames_seen
-        for i, d in enumerate(self.drivers):
-            if d.feedback.frames == seen[i]:
+        for i, _, fb in self._joints:
+            if fb.frames == seen[i]:
                 return False
         for _, fb in self._motor_frames:
             if fb.motor_stamp < fb.sample_time:
@@ -112,27 +113,32 @@ class Reader:
                 for io in self.ios:
                     io.receive(POLL_S, clock.now())
             now = clock.now()
-        seen = self.frames_seen
         # The drives' time-based checks (heartbeat loss) judge the time since a frame was last
         # dispatched; right after the host itself stalled, frames sent meanwhile may still be on
         # their way into the process (a pipe's reader thread, a socket): judge next cycle instead.
-        supervise = rec.wake_delay <= rec.period
-        for i, d in enumerate(self.drivers):
-            if supervise:
+        if rec.wake_delay <= rec.period:
+            for d in self.drivers:
                 d.supervise(now)
-            fb = d.feedback
-            if fb.frames != seen[i]:
-                seen[i] = fb.frames
-                rec.fresh[i] = True
-                rec.stale[i] = 0
+        self._take(rec)
+
+    def _take(self, rec: CycleRecord) -> None:
+        """Each joint's newest sample into the record, where one came since the last cycle."""
+        seen = self.frames_seen
+        fresh, stale = rec.fresh, rec.stale
+        for i, _, fb in self._joints:
+            frames = fb.frames
+            if frames != seen[i]:
+                seen[i] = frames
+                fresh[i] = True
+                stale[i] = 0
                 rec.q_raw[i] = fb.position
-                rec.stamp[i] = fb.sample_time
+                rec.stamp[i] = t = fb.sample_time
                 rec.tau_meas[i] = fb.torque
                 # the motor encoder only with its own sample (at or after the position's): else none this cycle
-                rec.q_motor[i] = fb.motor_position if fb.motor_stamp >= fb.sample_time else math.nan
+                rec.q_motor[i] = fb.motor_position if fb.motor_stamp >= t else math.nan
             else:
-                rec.fresh[i] = False
-                rec.stale[i] += 1
+                fresh[i] = False
+                stale[i] += 1
 
 
 @compiled
