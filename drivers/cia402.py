@@ -115,7 +115,10 @@ _I32 = struct.Struct("<i")                # TPDO2's velocity, TPDO3's other enco
 
 
 def encode_rpdo1(controlword: int, torque_permille: int) -> bytes:
-    return _RPDO1.pack(controlword & 0xFFFF, max(-32768, min(32767, int(torque_permille))))
+    """The torque clamped to INTEGER16 (max(-32768, min(32767, v)), written out: it runs every cycle)."""
+    v = int(torque_permille)
+    v = v if v < 32767 else 32767
+    return _RPDO1.pack(controlword & 0xFFFF, v if v > -32768 else -32768)
 
 
 def decode_rpdo1(data: bytes | bytearray) -> tuple[int, int]:

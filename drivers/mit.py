@@ -37,8 +37,12 @@ ERRORS = {0: "no fault", 1: "motor over-temperature", 2: "over-current", 3: "ove
 
 
 def _code(x: float, lo: float, hi: float, span: float, full: int) -> int:
-    """float_to_uint with its range's constants at hand (span = hi - lo, full = 2^bits - 1)."""
-    return int((min(max(x, lo), hi) - lo) * full / span)
+    """float_to_uint with its range's constants at hand (span = hi - lo, full = 2^bits - 1). The
+    clamp is min(max(x, lo), hi) written out, which is the same for every x, NaN included (it
+    stays NaN, and int() refuses it)."""
+    x = lo if lo > x else x
+    x = hi if hi < x else x
+    return int((x - lo) * full / span)
 
 
 def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
@@ -58,43 +62,42 @@ def code_centre(u: int, lo: float, hi: float, bits: int) -> float:
 
 
 class Ranges:
-    """A motor model's ranges, with each field's (lo, hi, hi - lo) worked out once for the codec
-    (the same numbers float_to_uint and uint_to_float compute from lo and hi on every call)."""
+    """A motor model's ranges, with each field's low end and span (hi - lo) worked out once for the
+    codec: the numbers float_to_uint and uint_to_float compute from lo and hi on every call."""
 
-    __slots__ = ("p", "v", "t", "kp", "kd", "pf", "vf", "tf", "kpf", "kdf")
+    __slots__ = ("p", "v", "t", "kp", "kd", "p_lo", "v_lo", "t_lo", "p_span", "v_span", "t_span", "kp_span",
+                 "kd_span")
 
     def __init__(self, p_max: float, v_max: float, t_max: float, kp_max: float = 500.0, kd_max: float = 5.0):
         self.p, self.v, self.t, self.kp, self.kd = p_max, v_max, t_max, kp_max, kd_max
-        self.pf = (-p_max, p_max, p_max - -p_max)
-        self.vf = (-v_max, v_max, v_max - -v_max)
-        self.tf = (-t_max, t_max, t_max - -t_max)
-        self.kpf = (0.0, kp_max, kp_max - 0.0)
-        self.kdf = (0.0, kd_max, kd_max - 0.0)
+        self.p_lo, self.v_lo, self.t_lo = -p_max, -v_max, -t_max
+        self.p_span, self.v_span, self.t_span = p_max - -p_max, v_max - -v_max, t_max - -t_max
+        self.kp_span, self.kd_span = kp_max - 0.0, kd_max - 0.0      # Kp and Kd run from 0
 
 
 def pack_command(p: float, v: float, kp: float, kd: float, t: float, r: Ranges) -> bytes:
     """Encode a command; the position code is capped at 0xFFFE so no command aliases a magic frame."""
-    pu = min(_code(p, *r.pf, 0xFFFF), 0xFFFE)
-    vu = _code(v, *r.vf, 0xFFF)
-    kpu = _code(kp, *r.kpf, 0xFFF)
-    kdu = _code(kd, *r.kdf, 0xFFF)
-    tu = _code(t, *r.tf, 0xFFF)
+    pu = min(_code(p, r.p_lo, r.p, r.p_span, 0xFFFF), 0xFFFE)
+    vu = _code(v, r.v_lo, r.v, r.v_span, 0xFFF)
+    kpu = _code(kp, 0.0, r.kp, r.kp_span, 0xFFF)
+    kdu = _code(kd, 0.0, r.kd, r.kd_span, 0xFFF)
+    tu = _code(t, r.t_lo, r.t, r.t_span, 0xFFF)
     return (pu << 48 | vu << 36 | kpu << 24 | kdu << 12 | tu).to_bytes(8, "big")
 
 
 def unpack_command(data: bytes, r: Ranges) -> tuple[float, float, float, float, float]:
     if len(data) != 8:
         raise ProtocolError(f"MIT command must be 8 bytes, got {len(data)}")
-    w = int.from_bytes(data, "big")
-    (plo, _, ps), (vlo, _, vs), (kplo, _, kps), (kdlo, _, kds), (tlo, _, ts) = r.pf, r.vf, r.kpf, r.kdf, r.tf
-    return ((w >> 48) * ps / 0xFFFF + plo, (w >> 36 & 0xFFF) * vs / 0xFFF + vlo,
-            (w >> 24 & 0xFFF) * kps / 0xFFF + kplo, (w >> 12 & 0xFFF) * kds / 0xFFF + kdlo,
-            (w & 0xFFF) * ts / 0xFFF + tlo)
+    d = data
+    return ((d[0] << 8 | d[1]) * r.p_span / 0xFFFF + r.p_lo, (d[2] << 4 | d[3] >> 4) * r.v_span / 0xFFF + r.v_lo,
+            ((d[3] & 0xF) << 8 | d[4]) * r.kp_span / 0xFFF + 0.0, (d[5] << 4 | d[6] >> 4) * r.kd_span / 0xFFF + 0.0,
+            ((d[6] & 0xF) << 8 | d[7]) * r.t_span / 0xFFF + r.t_lo)
 
 
 def pack_reply(motor_id: int, p: float, v: float, t: float, r: Ranges, temperature: int | None = None,
                error: int | None = None) -> bytes:
-    w = (motor_id & 0xFF) << 40 | _code(p, *r.pf, 0xFFFF) << 24 | _code(v, *r.vf, 0xFFF) << 12 | _code(t, *r.tf, 0xFFF)
+    w = ((motor_id & 0xFF) << 40 | _code(p, r.p_lo, r.p, r.p_span, 0xFFFF) << 24
+         | _code(v, r.v_lo, r.v, r.v_span, 0xFFF) << 12 | _code(t, r.t_lo, r.t, r.t_span, 0xFFF))
     if error is None:
         return w.to_bytes(6, "big")
     return (w << 16 | ((temperature if temperature is not None else 40) & 0xFF) << 8 | error & 0xFF).to_bytes(8, "big")
@@ -103,19 +106,20 @@ def pack_reply(motor_id: int, p: float, v: float, t: float, r: Ranges, temperatu
 def unpack_reply(data: bytes | bytearray, r: Ranges) -> tuple[int, float, float, float, int | None, int | None]:
     """-> (motor id, position, velocity, torque, temperature byte or None, error code or None).
 
-    The firmware truncates each value to its code; each is decoded at its code's centre (code_centre)."""
-    n = len(data)
+    The firmware truncates each value to its code; each is decoded at its code's centre (code_centre,
+    with its min(x, hi) written out as `hi if hi < x else x`, which is the same for every x)."""
+    d = data
+    n = len(d)
     if n == 8:
-        temp, err = data[6], data[7]
+        temp, err = d[6], d[7]
     elif n == 6:
         temp = err = None
     else:
         raise ProtocolError(f"MIT reply must be 6 or 8 bytes, got {n}")
-    w = int.from_bytes(data[1:6], "big")
-    (plo, phi, ps), (vlo, vhi, vs), (tlo, thi, ts) = r.pf, r.vf, r.tf
-    return (data[0], min(((w >> 24) + 0.5) * ps / 0xFFFF + plo, phi),
-            min(((w >> 12 & 0xFFF) + 0.5) * vs / 0xFFF + vlo, vhi),
-            min(((w & 0xFFF) + 0.5) * ts / 0xFFF + tlo, thi), temp, err)
+    p = ((d[1] << 8 | d[2]) + 0.5) * r.p_span / 0xFFFF + r.p_lo
+    v = ((d[3] << 4 | d[4] >> 4) + 0.5) * r.v_span / 0xFFF + r.v_lo
+    t = (((d[4] & 0xF) << 8 | d[5]) + 0.5) * r.t_span / 0xFFF + r.t_lo
+    return (d[0], r.p if r.p < p else p, r.v if r.v < v else v, r.t if r.t < t else t, temp, err)
 
 
 class MitDriver(Driver):
@@ -193,7 +197,8 @@ class MitDriver(Driver):
 
     def command(self, tau: float) -> list[can.Message]:
         """pack_command(0, 0, 0, 0, motor torque), its constant fields packed once."""
-        tu = _code(self.units.motor_torque(tau), *self.r.tf, 0xFFF)
+        r = self.r
+        tu = _code(self.units.motor_torque(tau), r.t_lo, r.t, r.t_span, 0xFFF)
         return [message(self.node_id, (self._command_head | tu).to_bytes(8, "big"))]
 
     def zero_command(self) -> list[can.Message]:

@@ -192,3 +192,112 @@ def test_mit_driver_command_is_pack_command_of_the_motor_torque():
                                                                           d.units.motor_torque(t), d.r))], tau)
             got = outcome(d.command, tau)
             assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+
+
+def test_message_is_the_keyword_built_frame():
+    """drivers.base.message passes python-can's arguments by position: the same Message as by keyword."""
+    for aid, data in ((0x201, b"\x0f\x00\x10\x00"), (0x000, [1, 2]), (0x7FF, b""), (0x2E, bytes(8)), (5, bytearray(3))):
+        got = message(aid, data)
+        want = can.Message(arbitration_id=aid, data=bytes(data), is_extended_id=False)
+        assert got.equals(want, timestamp_delta=None, check_channel=True, check_direction=True)
+        assert type(got.data) is bytearray and got.dlc == len(want.data) and got.timestamp == 0.0
+        assert (got.is_fd, got.bitrate_switch, got.error_state_indicator, got.is_error_frame) == (False,) * 4
+
+
+# ---------------------------------------------------------------- CiA 402
+def ref_encode_rpdo1(controlword, torque_permille):
+    return struct.pack("<Hh", controlword & 0xFFFF, max(-32768, min(32767, int(torque_permille))))
+
+
+def ref_sw_state(statusword):
+    for mask, value, name in C.SW_STATES:
+        if statusword & mask == value:
+            return name
+    return C.states.UNKNOWN
+
+
+def _variants(protocol):
+    """The shipped joints, and each with its direction reversed, a gear and a zero offset."""
+    import dataclasses
+    for j in robot(protocol).joints:
+        yield j.driver
+        yield dataclasses.replace(j.driver, direction=-j.driver.direction, gear_ratio=7.3, zero_offset=0.3)
+
+
+def test_cia402_sw_state_every_statusword():
+    for sw in range(0x10000):
+        assert C.sw_state(sw) == ref_sw_state(sw), hex(sw)
+    assert C.sw_state(-1) == ref_sw_state(-1) and C.sw_state(1 << 20 | 0x27) == ref_sw_state(1 << 20 | 0x27)
+
+
+def test_cia402_encode_rpdo1_about_the_int16_ends():
+    for cw in (0, 0x0F, 0x1234F, -1):
+        for v in [*range(-33000, -32000), *range(-5, 6), *range(32000, 33000), 10**9, -10**9, 1.7, -1.7, 32767.9,
+                  -32768.9, True, math.inf, math.nan]:
+            assert same(outcome(C.encode_rpdo1, cw, v), outcome(ref_encode_rpdo1, cw, v)), (cw, v)
+
+
+def test_cia402_driver_command_is_the_rpdo1_of_the_rounded_per_mille():
+    for cfg in _variants("cia402"):
+        d = Cia402Driver("j", cfg, 0.001)
+        d.controlword = 0x0F
+        for tau in _taus(40 * d.rated * cfg.gear_ratio):
+            want = outcome(lambda t: [message(C.RPDO1 + d.node_id, ref_encode_rpdo1(
+                d.controlword, int(round(d.units.motor_torque(t) / d.rated * 1000.0))))], tau)
+            got = outcome(d.command, tau)
+            assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+
+
+# ---------------------------------------------------------------- ODrive
+def ref_encode_input_torque(torque):
+    return struct.pack("<f", torque).ljust(8, b"\0")
+
+
+def test_odrive_encode_input_torque_about_the_f32_ends():
+    f32max = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+    for x in [*grid(-f32max, f32max), *grid(-3.0, 3.0), 3.4028235677973366e38, 3.402823669e38, 1e39, -1e39, 1e-46,
+              5e-324, 7]:
+        assert same(outcome(O.encode_input_torque, x), outcome(ref_encode_input_torque, x)), x
+
+
+def test_odrive_driver_command_is_set_input_torque_of_the_motor_torque():
+    for cfg in _variants("odrive"):
+        d = OdriveDriver("j", cfg, 0.001)
+        for tau in _taus(100.0):
+            want = outcome(lambda t: [message(O.arb_id(d.node_id, O.SET_INPUT_TORQUE),
+                                              ref_encode_input_torque(d.units.motor_torque(t)))], tau)
+            got = outcome(d.command, tau)
+            assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+
+
+# ---------------------------------------------------------------- every driver's feedback, as the formulas say
+def test_the_drivers_feedback_is_the_units_formula_of_the_decoded_values():
+    rng = np.random.default_rng(2)
+    for cfg in _variants("mit"):
+        d = MitDriver("j", cfg, 0.001)
+        for k, data in enumerate(bytes([cfg.node_id, *rng.integers(0, 256, 5).tolist(), 40, 0]) for _ in range(300)):
+            d.reset_unwrap()
+            d.handle(can.Message(timestamp=k + 1.0, arbitration_id=d.host_id, data=data, is_extended_id=False), k)
+            _, p, v, t, _, _ = ref_unpack_reply(data, d.r)
+            fb = d.feedback
+            assert (fb.position, fb.velocity, fb.torque, fb.sample_time) == (
+                d.units.joint_angle(p), d.units.joint_velocity(v), d.units.joint_torque(t), k + 1.0)
+    for cfg in _variants("cia402"):
+        d = Cia402Driver("j", cfg, 0.001)
+        for k in range(300):
+            sw, pos, trq = 0x27, int(rng.integers(-2**31, 2**31)), int(rng.integers(-2**15, 2**15))
+            d.handle(can.Message(timestamp=k + 1.0, arbitration_id=C.TPDO1 + d.node_id, is_extended_id=False,
+                                 data=struct.pack("<Hih", sw, pos, trq)), k)
+            fb = d.feedback
+            assert (fb.position, fb.torque, fb.sample_time, d.state) == (
+                d.units.joint_angle(pos * d.rad_per_count), d.units.joint_torque(trq / 1000.0 * d.rated), k + 1.0,
+                C.states.OPERATION_ENABLED)
+    for cfg in _variants("odrive"):
+        d = OdriveDriver("j", cfg, 0.001)
+        for k in range(300):
+            pos, vel = struct.unpack("<ff", struct.pack("<ff", *rng.uniform(-1e3, 1e3, 2)))
+            d.handle(can.Message(timestamp=k + 1.0, arbitration_id=O.arb_id(d.node_id, O.GET_ENCODER_ESTIMATES),
+                                 is_extended_id=False, data=struct.pack("<ff", pos, vel)), k)
+            fb = d.feedback
+            assert (fb.position, fb.velocity, fb.sample_time) == (
+                d.units.joint_angle(pos * O.TWO_PI), d.units.joint_velocity(vel * O.TWO_PI), k + 1.0)
