@@ -110,6 +110,8 @@ def unpack_reply(data: bytes | bytearray, r: Ranges) -> tuple[int, float, float,
     with its min(x, hi) written out as `hi if hi < x else x`, which is the same for every x)."""
     d = data
     n = len(d)
+    temp: int | None
+    err: int | None
     if n == 8:
         temp, err = d[6], d[7]
     elif n == 6:

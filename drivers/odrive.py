@@ -81,7 +81,7 @@ def encode_heartbeat(error: int, state: int, procedure_result: int = 0, traj_don
     return struct.pack("<IBBBx", error, state, procedure_result, 1 if traj_done else 0)
 
 
-def decode_heartbeat(data: bytes) -> tuple[int, int]:
+def decode_heartbeat(data: bytes | bytearray) -> tuple[int, int]:
     if len(data) != 8:
         raise ProtocolError(f"heartbeat must be 8 bytes, got {len(data)}")
     err, state = struct.unpack_from("<IB", data)

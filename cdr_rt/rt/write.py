@@ -53,18 +53,20 @@ class WriteStage:
         keeps the drives from timing out."""
         if tau is not None:
             self.send(tau, rec.woke)
-            self.tau[:] = tau
-            rec.tau[:] = tau
+            self.tau[...] = tau
+            rec.tau[...] = tau
         else:
-            self.tau[:] = 0.0
-            rec.tau[:] = 0.0
+            self.tau[...] = 0.0
+            rec.tau[...] = 0.0
         self.session.send_heartbeats()
 
     def send(self, tau: np.ndarray, now: float) -> None:
         taus = tau.tolist()
         sent = self.sent
         for b, (io, joints) in enumerate(self.bus_joints):
-            frames = [m for i, d in joints for m in d.command(taus[i])]
+            frames: list = []
+            for i, d in joints:
+                frames += d.command(taus[i])
             sent[b] = len(frames)
             if not io.send(frames):
                 self.ratelog("send", now, logging.ERROR, "bus %s: send failed: %s", io.name, io.last_error)

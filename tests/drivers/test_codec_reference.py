@@ -6,6 +6,7 @@ them, +-inf, NaN (the reference raises on it; so must the codec, with the same e
 -0.0, signed zeros of the ranges, every code of each decoded field, and ranges given as ints.
 """
 
+import dataclasses
 import math
 import struct
 
@@ -184,14 +185,22 @@ def _frames_equal(a: list[can.Message], b: list[can.Message]) -> bool:
         and type(x.data) is type(y.data) is bytearray for x, y in zip(a, b, strict=True))
 
 
+def _assert_commands(d, reference, taus):
+    """d.command(tau) is reference(d, tau) for every tau: the same frames, or the same exception type."""
+    for tau in taus:
+        want = outcome(reference, d, tau)
+        got = outcome(d.command, tau)
+        assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+
+
+def ref_mit_command(d, tau):
+    return [message(d.node_id, ref_pack_command(0.0, 0.0, 0.0, 0.0, d.units.motor_torque(tau), d.r))]
+
+
 def test_mit_driver_command_is_pack_command_of_the_motor_torque():
-    for j in robot("mit").joints:
-        d = MitDriver("j", j.driver, 0.001)
-        for tau in _taus(d.r.t * d.cfg.gear_ratio):
-            want = outcome(lambda t: [message(d.node_id, ref_pack_command(0.0, 0.0, 0.0, 0.0,
-                                                                          d.units.motor_torque(t), d.r))], tau)
-            got = outcome(d.command, tau)
-            assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+    for cfg in _variants("mit"):
+        d = MitDriver("j", cfg, 0.001)
+        _assert_commands(d, ref_mit_command, _taus(d.r.t * cfg.gear_ratio))
 
 
 def test_message_is_the_keyword_built_frame():
@@ -218,7 +227,6 @@ def ref_sw_state(statusword):
 
 def _variants(protocol):
     """The shipped joints, and each with its direction reversed, a gear and a zero offset."""
-    import dataclasses
     for j in robot(protocol).joints:
         yield j.driver
         yield dataclasses.replace(j.driver, direction=-j.driver.direction, gear_ratio=7.3, zero_offset=0.3)
@@ -237,15 +245,16 @@ def test_cia402_encode_rpdo1_about_the_int16_ends():
             assert same(outcome(C.encode_rpdo1, cw, v), outcome(ref_encode_rpdo1, cw, v)), (cw, v)
 
 
+def ref_cia402_command(d, tau):
+    return [message(C.RPDO1 + d.node_id, ref_encode_rpdo1(d.controlword,
+                                                          int(round(d.units.motor_torque(tau) / d.rated * 1000.0))))]
+
+
 def test_cia402_driver_command_is_the_rpdo1_of_the_rounded_per_mille():
     for cfg in _variants("cia402"):
         d = Cia402Driver("j", cfg, 0.001)
         d.controlword = 0x0F
-        for tau in _taus(40 * d.rated * cfg.gear_ratio):
-            want = outcome(lambda t: [message(C.RPDO1 + d.node_id, ref_encode_rpdo1(
-                d.controlword, int(round(d.units.motor_torque(t) / d.rated * 1000.0))))], tau)
-            got = outcome(d.command, tau)
-            assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+        _assert_commands(d, ref_cia402_command, _taus(40 * d.rated * cfg.gear_ratio))
 
 
 # ---------------------------------------------------------------- ODrive
@@ -260,14 +269,13 @@ def test_odrive_encode_input_torque_about_the_f32_ends():
         assert same(outcome(O.encode_input_torque, x), outcome(ref_encode_input_torque, x)), x
 
 
+def ref_odrive_command(d, tau):
+    return [message(O.arb_id(d.node_id, O.SET_INPUT_TORQUE), ref_encode_input_torque(d.units.motor_torque(tau)))]
+
+
 def test_odrive_driver_command_is_set_input_torque_of_the_motor_torque():
     for cfg in _variants("odrive"):
-        d = OdriveDriver("j", cfg, 0.001)
-        for tau in _taus(100.0):
-            want = outcome(lambda t: [message(O.arb_id(d.node_id, O.SET_INPUT_TORQUE),
-                                              ref_encode_input_torque(d.units.motor_torque(t)))], tau)
-            got = outcome(d.command, tau)
-            assert got is want if isinstance(want, type) else _frames_equal(got, want), tau
+        _assert_commands(OdriveDriver("j", cfg, 0.001), ref_odrive_command, _taus(100.0))
 
 
 # ---------------------------------------------------------------- every driver's feedback, as the formulas say
