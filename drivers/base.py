@@ -90,9 +90,9 @@ class HostHeartbeat:
     period: float
 
 
-@dataclass
+@dataclass(slots=True)
 class Feedback:
-    """Newest decoded state of one joint, in SI joint units."""
+    """Newest decoded state of one joint, in SI joint units (slots: written and read every cycle)."""
 
     position: float = math.nan      # rad
     velocity: float = math.nan      # rad/s (nan if the protocol does not report it)
@@ -111,6 +111,8 @@ class Feedback:
 
 class Units:
     """Joint <-> motor conversions: motor = direction * gear * (joint - zero_offset)."""
+
+    __slots__ = ("gear", "sign", "zero")
 
     def __init__(self, cfg: DriverConfig):
         self.gear = cfg.gear_ratio
