@@ -305,10 +305,11 @@ class Driver(ABC):
 
 def message(arb_id: int, data: Iterable[int] | bytes = b"") -> can.Message:
     """A standard-id data frame. Always a new Message: a CAN log keeps each frame it is handed
-    (drivers.bus_io.BusIO.taps) while the next cycle's is built. The arguments go by position
-    (python-can's order: timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame,
-    channel, dlc, data), the data as the bytearray the Message keeps: a third of the keyword call's
-    time, on every command frame (tests/drivers/test_codec_reference.py holds it to the keyword form)."""
+    (drivers.bus_io.BusIO.taps) while the next cycle's is built. Every command frame is built here,
+    so the constructor gets its cheapest call: the arguments by position (python-can's order:
+    timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data;
+    tests/drivers/test_codec_reference.py holds it to the keyword form), the data as the bytearray
+    the Message keeps (anything else it converts)."""
     return can.Message(0.0, arb_id, False, False, False, None, None, bytearray(data))
 
 
