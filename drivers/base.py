@@ -90,9 +90,9 @@ class HostHeartbeat:
     period: float
 
 
-@dataclass
+@dataclass(slots=True)
 class Feedback:
-    """Newest decoded state of one joint, in SI joint units."""
+    """Newest decoded state of one joint, in SI joint units (slots: written and read every cycle)."""
 
     position: float = math.nan      # rad
     velocity: float = math.nan      # rad/s (nan if the protocol does not report it)
@@ -111,6 +111,8 @@ class Feedback:
 
 class Units:
     """Joint <-> motor conversions: motor = direction * gear * (joint - zero_offset)."""
+
+    __slots__ = ("gear", "sign", "zero")
 
     def __init__(self, cfg: DriverConfig):
         self.gear = cfg.gear_ratio
@@ -302,7 +304,13 @@ class Driver(ABC):
 
 
 def message(arb_id: int, data: Iterable[int] | bytes = b"") -> can.Message:
-    return can.Message(arbitration_id=arb_id, data=bytes(data), is_extended_id=False)
+    """A standard-id data frame. Always a new Message: a CAN log keeps each frame it is handed
+    (drivers.bus_io.BusIO.taps) while the next cycle's is built. Every command frame is built here,
+    so the constructor gets its cheapest call: the arguments by position (python-can's order:
+    timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data;
+    tests/drivers/test_codec_reference.py holds it to the keyword form), the data as the bytearray
+    the Message keeps (anything else it converts)."""
+    return can.Message(0.0, arb_id, False, False, False, None, None, bytearray(data))
 
 
 def torque_issue(lim: Any, most: float, why: str) -> list[tuple[str, str]]:
