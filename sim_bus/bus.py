@@ -122,7 +122,18 @@ class SimBus(can.BusABC):
         differed from one run to the next)."""
         if self.robot.realtime:
             return super().recv(timeout)
+        if timeout == 0:                      # the cycle's drain: no wait
+            return self._pop()
         return self._recv_internal(timeout)[0]
+
+    def _pop(self) -> can.Message | None:
+        """The first frame waiting that the filters pass (lockstep: applied on receipt)."""
+        rx = self._rx
+        while rx:
+            msg = rx.popleft()
+            if self._matches_filters(msg):
+                return msg
+        return None
 
     def _recv_internal(self, timeout: float | None):
         rx = self._rx
@@ -134,10 +145,9 @@ class SimBus(can.BusABC):
             lockstep = cast(world.SimRobot, robot)          # a SimProcess runs in real time
             deadline = lockstep.t + (LOCKSTEP_FOREVER if timeout is None else timeout)
             while True:
-                while rx:
-                    msg = rx.popleft()
-                    if self._matches_filters(msg):
-                        return msg, True
+                msg = self._pop()
+                if msg is not None:
+                    return msg, True
                 if timeout == 0 or lockstep.t >= deadline - 1e-12:
                     return None, True
                 before = lockstep.t
