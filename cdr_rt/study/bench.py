@@ -268,53 +268,107 @@ def bench_protocol_codecs(t: Table, quick: bool) -> None:
             L.close()
 
 
-def _host_cycle(run, n: int) -> tuple[np.ndarray, float]:
-    """Per cycle, the host side (read..write minus the simulated drives' work in it) [s], and the
-    simulated s per wall s of the whole lockstep loop."""
+class _HostCycle:
+    """One lockstep loop whose cycles are timed in blocks: per cycle the host side (read..write
+    minus the simulated drives' work inside it, sim.deliver) [s], and the simulated s per wall s
+    of the whole lockstep loop (the drives included)."""
 
-    L = launch(run)
-    try:
-        sims = L.sims
-        spent = {"s": 0.0}
-        for sim in sims:
+    def __init__(self, run):
+        self.L = L = launch(run)
+        self.spent = 0.0
+        self.wall = self.simulated = 0.0
+        for sim in L.sims:
             orig = sim.deliver
 
             def deliver(*a, _orig=orig, **k):
                 t0 = time.perf_counter()
                 _orig(*a, **k)
-                spent["s"] += time.perf_counter() - t0
+                self.spent += time.perf_counter() - t0
             sim.deliver = deliver
         L.loop.start()
         L.loop.begin()
         for _ in range(300):
             L.loop.cycle()
+
+    def block(self, n: int) -> np.ndarray:
+        loop = self.L.loop
         host = np.empty(n)
         t0 = time.perf_counter()
         for i in range(n):
-            spent["s"] = 0.0
-            L.loop.cycle()
-            host[i] = L.loop.rec.cycle_s - spent["s"]
-        return host, n * L.loop.T / (time.perf_counter() - t0)
+            self.spent = 0.0
+            loop.cycle()
+            host[i] = loop.rec.cycle_s - self.spent
+        self.wall += time.perf_counter() - t0
+        self.simulated += n * loop.T
+        return host
+
+    def close(self) -> None:
+        self.L.loop.stop()
+        self.L.close()
+
+
+class _Reference:
+    """A fixed piece of Python and numpy work timed in the same turns as the loops: this machine's
+    speed at the minute (its slow phases raise it with the cycles), to read the cycle against."""
+
+    def __init__(self):
+        self.a = np.zeros(2)
+
+    def block(self, n: int) -> np.ndarray:
+        out = np.empty(n)
+        a = self.a
+        for i in range(n):
+            t0 = time.perf_counter()
+            x = 0.0
+            for j in range(100):
+                x += a[j & 1] * 0.5 + j
+            out[i] = time.perf_counter() - t0
+        return out
+
+
+def _interleaved(runs: dict[str, Any], n: int, block: int = 250) -> tuple[dict[str, tuple[np.ndarray, float]],
+                                                                          np.ndarray]:
+    """Each run's host cycles, n of them in blocks taken in turns, and the machine's reference
+    work timed in the same turns: the runs see the same minutes of this shared machine (its slow
+    phases double every cycle for minutes; one protocol after the other compared those minutes,
+    not the protocols)."""
+    loops = {name: _HostCycle(run) for name, run in runs.items()}
+    ref = _Reference()
+    try:
+        samples: dict[str, list[np.ndarray]] = {name: [] for name in runs}
+        refs = []
+        for _ in range(max(1, n // block)):
+            for name, hc in loops.items():
+                samples[name].append(hc.block(block))
+            refs.append(ref.block(block // 5))
+        out = {name: (np.concatenate(samples[name]), hc.simulated / hc.wall) for name, hc in loops.items()}
+        return out, np.concatenate(refs)
     finally:
-        L.loop.stop()
-        L.close()
+        for hc in loops.values():
+            hc.close()
 
 
 def bench_cycle(t: Table, quick: bool) -> None:
     """The host side of one cycle, lockstep: what a robot PC spends (decode, estimate, control,
     safety, encode, send), apart from the simulated drives' firmware work, which on hardware runs
-    in the drives (on the simulated bus it runs inside send)."""
+    in the drives (on the simulated bus it runs inside send). The protocols in turns, 250 cycles
+    at a time."""
     n = 2000 if quick else 10000
-    for proto, bundle in PROTOCOLS.items():
-        run_name = bundle.shipped_run
-        run = _run_cfg(run_name, **{"loop.clock": "lockstep", "case.duration": 1e6})
-        host, speed = _host_cycle(run, n)
+    runs = {proto: _run_cfg(bundle.shipped_run, **{"loop.clock": "lockstep", "case.duration": 1e6})
+            for proto, bundle in PROTOCOLS.items()}
+    cycles, ref = _interleaved(runs, n)
+    ref_us = float(np.median(ref)) * 1e6
+    t.add("host cycle (lockstep)", "machine: a fixed reference work, median", ref_us, "us",
+          "timed in the same turns; a slow phase of this machine raises it with the cycles")
+    for proto, (host, speed) in cycles.items():
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median", np.median(host) * 1e6, "us",
-              "goal <= 50 us")
+              "goal <= 50 us; protocols in turns")
+        t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side median / reference work",
+              np.median(host) * 1e6 / ref_us, "ratio", "reads across runs on machines of one kind")
         t.add("host cycle (lockstep)", f"{proto}, 2 joints: host side p99", np.percentile(host, 99) * 1e6, "us")
         t.add("lockstep CAN loop", f"{proto}: simulated s per wall s", speed, "x", "incl. the simulated drives")
     run = _run_cfg("arm12", **{"loop.clock": "lockstep", "case.duration": 1e6})
-    host, speed = _host_cycle(run, n // 4)
+    (host, _), = _interleaved({"arm12": run}, n // 4)[0].values()
     t.add("host cycle (lockstep)", "cia402, 12 joints on 4 buses: host side median", np.median(host) * 1e6, "us",
           "goal <= 150 us")
     t.add("host cycle (lockstep)", "cia402, 12 joints on 4 buses: host side p99", np.percentile(host, 99) * 1e6, "us")
