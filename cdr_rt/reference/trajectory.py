@@ -95,7 +95,9 @@ class Trajectory:
         tt = t + self.phase
         A, w = self.amp, self.w
         if c == "smooth":     # case 1, every cycle of the default run: one compiled call
-            return _smooth(t, self.phase, w, self.off, A, self._aw, self._aww)
+            out = np.empty((3, self.n))
+            _smooth(t, self.phase, w, self.off, A, self._aw, self._aww, out)
+            return out[0], out[1], out[2]
         z = np.zeros(self.n)
         if c == "sine":
             return self.off + A * np.sin(w * tt), A * w * np.cos(w * tt), -A * w * w * np.sin(w * tt)
@@ -114,8 +116,10 @@ class Trajectory:
         return self.off + z, z, z.copy()  # hold
 
     def sample(self, t: float) -> Reference:
-        if self._smooth:
-            return Reference(*_smooth(t, self.phase, self.w, self.off, self.amp, self._aw, self._aww))
+        if self._smooth:            # fresh arrays each sample: a reference is kept past its cycle
+            out = np.empty((3, self.n))
+            _smooth(t, self.phase, self.w, self.off, self.amp, self._aw, self._aww, out)
+            return Reference(out[0], out[1], out[2])
         q, dq, ddq = self.raw(t)
         if not self._filt:
             return Reference(q, dq, ddq)
@@ -129,14 +133,14 @@ class Trajectory:
 
 
 @compiled
-def _smooth(t, phase, w, off, A, aw, aww):
-    """Case 1's reference offset + A (1 - cos w (t + phase)) and its derivatives (q, dq, ddq)."""
+def _smooth(t, phase, w, off, A, aw, aww, out):
+    """Case 1's reference offset + A (1 - cos w (t + phase)) and its derivatives into out's rows
+    (q, dq, ddq; allocated by the caller: an array made here costs more to hand back than to fill)."""
     n = phase.shape[0]
-    q, dq, ddq = np.empty(n), np.empty(n), np.empty(n)
+    q, dq, ddq = out[0], out[1], out[2]
     for j in range(n):
         wt = w[j] * (t + phase[j])
         cs, sn = np.cos(wt), np.sin(wt)
         q[j] = off[j] + A[j] - A[j] * cs
         dq[j] = aw[j] * sn
         ddq[j] = aww[j] * cs
-    return q, dq, ddq
