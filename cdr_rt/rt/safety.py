@@ -234,11 +234,10 @@ class Safety:
 
 _OK, _BAD, _POSITION, _VELOCITY, _TRACKING = range(5)
 
-# A compiled verdict (cdr_rt.rt.supervision's too) allocates nothing: compiled as a law's kernel is
-verdict = row_kernel
+# each compiled verdict below allocates nothing: compiled as a law's kernel is (controllers.kernel.row_kernel)
 
 
-@verdict
+@row_kernel
 def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     """(verdict, joint): _OK, or the first cause in the order bad feedback (a position not finite),
     position, velocity, tracking error, each at its first joint."""
@@ -264,7 +263,7 @@ def _state_code(q, qd, rq, q_min, q_max, qd_max, e_max):
     return _OK, -1                      # a velocity or reference that is not a number: no verdict here
 
 
-@verdict
+@row_kernel
 def _ref_inside(rq, soft_min, soft_max):
     for j in range(rq.shape[0]):
         if not (soft_min[j] <= rq[j] <= soft_max[j]):       # also False for a NaN
@@ -272,12 +271,12 @@ def _ref_inside(rq, soft_min, soft_max):
     return True
 
 
-@verdict
+@row_kernel
 def _state_ok(q, qd, rq, soft_min, soft_max, q_min, q_max, qd_max, e_max):
     return _ref_inside(rq, soft_min, soft_max) and _state_code(q, qd, rq, q_min, q_max, qd_max, e_max)[0] == _OK
 
 
-@verdict
+@row_kernel
 def _limit(tau, tau_fault, tau_max, dtau_max, rate, last_tau, tau_out, counts):
     """-1 where a torque is not finite or beyond the fault ratio (nothing changed). Else tau clamped
     to +-tau_max and (rate) kept within dtau_max of last_tau, into tau_out and last_tau; the clamps

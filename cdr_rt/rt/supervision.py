@@ -38,7 +38,7 @@ import can
 import numpy as np
 
 from cdr_rt.config.supervision import SupervisionConfig
-from cdr_rt.rt.safety import verdict
+from cdr_rt.controllers.kernel import row_kernel
 from drivers.busload import bus_loads, frame_bits
 from drivers.cia402 import SYNC_ID
 from drivers.watchdogs import drive_timeouts
@@ -674,7 +674,7 @@ _IX_COLUMNS = 4
 _NONE, _PV_HIT, _TQ_HIT, _GROW = range(4)
 
 
-@verdict
+@row_kernel
 def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv, ratio, cycles):
     """(verdict, joint) of DriveNumbers over the fresh samples, in joint order, the first hit ending it:
 
