@@ -38,7 +38,7 @@ import can
 import numpy as np
 
 from cdr_rt.config.supervision import SupervisionConfig
-from cdr_rt.controllers.kernel import row_kernel
+from cdr_rt.controllers.kernel import layout, row_kernel
 from drivers.busload import bus_loads, frame_bits
 from drivers.cia402 import SYNC_ID
 from drivers.watchdogs import drive_timeouts
@@ -568,12 +568,13 @@ class DriveNumbers(Monitor):
         self._window = float(self.pv_window) if self.pv_window is not None else 0.0
         self._ratio = float(cfg.torque_tolerance_ratio)
         self._cycles = int(self.tq_cycles) if self.tq_cycles is not None else 0
-        self._st = np.zeros((n, _ST_COLUMNS))
-        self._st[:, _PV_TOL] = np.radians(np.broadcast_to(np.asarray(cfg.position_velocity_tolerance_deg, float), (n,)))
-        self._st[:, _TQ_TOL] = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,))
-        self._vel = self._st[:, _VEL]            # a view: the drives' velocities, gathered each cycle
-        self._ix = np.zeros((n, _IX_COLUMNS), dtype=np.int64)
-        # (stamp, position, velocity integral) of each joint's samples in the window, oldest at _HEAD;
+        self._st = np.zeros((n, len(_S)))
+        pv_tol = np.asarray(cfg.position_velocity_tolerance_deg, float)
+        self._st[:, _S.pv_tol] = np.radians(np.broadcast_to(pv_tol, (n,)))
+        self._st[:, _S.tq_tol] = np.broadcast_to(np.asarray(cfg.torque_tolerance, float), (n,))
+        self._vel = self._st[:, _S.vel]            # a view: the drives' velocities, gathered each cycle
+        self._ix = np.zeros((n, len(_IX)), dtype=np.int64)
+        # (stamp, position, velocity integral) of each joint's samples in the window, oldest at its head;
         # it grows where a window holds more samples (_grow), so no sample is ever dropped from it
         self._ring = np.zeros((n, max(4, int(math.ceil(self._window / period)) + 4), 3))
         self._feedback = [(i, d.feedback) for i, d in enumerate(self.drivers)]    # (as the read stage keeps them)
@@ -591,21 +592,21 @@ class DriveNumbers(Monitor):
     @property
     def pv_worst(self) -> list[float]:
         """Per joint, the largest disagreement seen [rad]."""
-        return self._st[:, _PV_WORST].tolist()
+        return self._st[:, _S.pv_worst].tolist()
 
     @property
     def tq_worst(self) -> list[float]:
         """Per joint, the largest torque disagreement seen [N m]."""
-        return self._st[:, _TQ_WORST].tolist()
+        return self._st[:, _S.tq_worst].tolist()
 
     @property
     def streak(self) -> list[int]:
         """Per joint, the consecutive fresh samples whose torque disagreed."""
-        return self._ix[:, _STREAK].tolist()
+        return self._ix[:, _IX.streak].tolist()
 
     def reset(self) -> None:
-        self._ix[:, (_COUNT, _HAS_LAST, _STREAK)] = 0
-        self._st[:, (_INTEGRAL, _TAU_PREV)] = 0.0
+        self._ix[:, (_IX.count, _IX.has_last, _IX.streak)] = 0
+        self._st[:, (_S.integral, _S.tau_prev)] = 0.0
 
     def check(self, rec):
         if self._pv:
@@ -629,18 +630,18 @@ class DriveNumbers(Monitor):
                       self._window, self._pv, self._ratio, self._cycles)
 
     def _finding(self, code: int, i: int) -> tuple[str, int, str, dict]:
-        """A hit of _drive_numbers in words, from the numbers it left in st[i, _FOUND:]."""
-        a, b, c = self._st[i, _FOUND:_FOUND + 3].tolist()
+        """A hit of _drive_numbers in words, from the numbers it left in st[i, _S.found:]."""
+        a, b, c = self._st[i, _S.found:_S.found + 3].tolist()
         if code == _PV_HIT:
             moved, integrated, span = a, b, c
             return (POSITION_VELOCITY_MISMATCH, i,
                     f"position moved {math.degrees(moved):.2f} deg in {span * 1e3:.0f} ms while the drive's "
                     f"velocity integrates to {math.degrees(integrated):.2f} deg (tolerance "
-                    f"{math.degrees(self._st[i, _PV_TOL]):.2f} deg): a frozen encoder or position register, or "
+                    f"{math.degrees(self._st[i, _S.pv_tol]):.2f} deg): a frozen encoder or position register, or "
                     f"(with a motor-side velocity) a cable that went slack",
                     {"moved_deg": math.degrees(moved), "integrated_deg": math.degrees(integrated), "window_s": span})
         m, sent, tol = a, b, c
-        streak = int(self._ix[i, _STREAK])
+        streak = int(self._ix[i, _IX.streak])
         return (TORQUE_MISMATCH, i,
                 f"the drive reports {m:.2f} N m for {streak} samples while {sent:.2f} N m is "
                 f"commanded (tolerance {tol:.2f} N m): a drive in current limit, or one that does not "
@@ -652,25 +653,25 @@ class DriveNumbers(Monitor):
         n, cap, _ = ring.shape
         out = np.zeros((n, 2 * cap, 3))
         for i in range(n):
-            head, count = int(ix[i, _HEAD]), int(ix[i, _COUNT])
+            head, count = int(ix[i, _IX.head]), int(ix[i, _IX.count])
             out[i, :count] = ring[i, (head + np.arange(count)) % cap]
-            ix[i, _HEAD] = 0
+            ix[i, _IX.head] = 0
         self._ring = out
         self._rec = None                # the verdict's arguments name the new ring
 
     def status(self) -> dict:
         st, ix = self._st, self._ix
-        return {name: {"position_velocity_worst_deg": round(math.degrees(st[i, _PV_WORST]), 4),
-                       "torque_worst_nm": round(float(st[i, _TQ_WORST]), 3), "torque_streak": int(ix[i, _STREAK])}
+        return {name: {"position_velocity_worst_deg": round(math.degrees(st[i, _S.pv_worst]), 4),
+                       "torque_worst_nm": round(float(st[i, _S.tq_worst]), 3), "torque_streak": int(ix[i, _IX.streak])}
                 for i, name in enumerate(self.names)}
 
 
-# DriveNumbers' state, one row per joint: the columns of its float array
-_LAST_T, _LAST_V, _INTEGRAL, _PV_WORST, _PV_TOL, _TAU_PREV, _TQ_WORST, _TQ_TOL, _VEL, _FOUND = range(10)
-_ST_COLUMNS = _FOUND + 3        # a hit's three numbers: moved, integrated, span / reported, commanded, tolerance
+# DriveNumbers' state, one row per joint: the columns of its float array (found, found1, found2: a hit's
+# three numbers: moved, integrated, span / reported, commanded, tolerance) ...
+_S = layout("DriveNumbersState", "last_t", "last_v", "integral", "pv_worst", "pv_tol", "tau_prev", "tq_worst",
+            "tq_tol", "vel", "found", "found1", "found2")
 # ... and of its integer array: the ring's oldest entry and length, a last sample kept, the torque streak
-_HEAD, _COUNT, _HAS_LAST, _STREAK = range(4)
-_IX_COLUMNS = 4
+_IX = layout("DriveNumbersCounts", "head", "count", "has_last", "streak")
 _NONE, _PV_HIT, _TQ_HIT, _GROW = range(4)
 
 
@@ -687,48 +688,48 @@ def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv,
       outside it: _TQ_HIT.
 
     _GROW (nothing changed) where a ring could overflow: the caller grows it and asks again. The
-    hit's numbers go into st[joint, _FOUND:]; the command sent becomes the previous one in any case."""
+    hit's numbers go into st[joint, _S.found:]; the command sent becomes the previous one in any case."""
     n = fresh.shape[0]
     cap = ring.shape[1]
     code, hit = _NONE, -1
     if pv:
         for i in range(n):
-            if fresh[i] and ix[i, _COUNT] >= cap:
+            if fresh[i] and ix[i, _IX.count] >= cap:
                 return _GROW, i
         slack = window * (1 - 1e-9)                 # (k T sums round)
         for i in range(n):
             if not fresh[i]:
                 continue
-            v, q, t = st[i, _VEL], q_raw[i], stamp[i]
+            v, q, t = st[i, _S.vel], q_raw[i], stamp[i]
             if not (math.isfinite(v) and math.isfinite(q) and math.isfinite(t)):
                 continue
-            if ix[i, _HAS_LAST]:
-                dt = t - st[i, _LAST_T]
+            if ix[i, _IX.has_last]:
+                dt = t - st[i, _S.last_t]
                 if dt > window or dt < 0:           # a gap: nothing to compare across it
-                    ix[i, _COUNT] = 0
-                    st[i, _INTEGRAL] = 0.0
+                    ix[i, _IX.count] = 0
+                    st[i, _S.integral] = 0.0
                 elif dt > 0:
-                    st[i, _INTEGRAL] += 0.5 * (v + st[i, _LAST_V]) * dt
-            st[i, _LAST_T], st[i, _LAST_V] = t, v
-            ix[i, _HAS_LAST] = 1
-            head, count = ix[i, _HEAD], ix[i, _COUNT]
+                    st[i, _S.integral] += 0.5 * (v + st[i, _S.last_v]) * dt
+            st[i, _S.last_t], st[i, _S.last_v] = t, v
+            ix[i, _IX.has_last] = 1
+            head, count = ix[i, _IX.head], ix[i, _IX.count]
             k = (head + count) % cap
-            ring[i, k, 0], ring[i, k, 1], ring[i, k, 2] = t, q, st[i, _INTEGRAL]
+            ring[i, k, 0], ring[i, k, 1], ring[i, k, 2] = t, q, st[i, _S.integral]
             count += 1
             while count > 2 and t - ring[i, (head + 1) % cap, 0] >= window:
                 head = (head + 1) % cap
                 count -= 1
-            ix[i, _HEAD], ix[i, _COUNT] = head, count
+            ix[i, _IX.head], ix[i, _IX.count] = head, count
             t0 = ring[i, head, 0]
             if t - t0 < slack:
                 continue
-            moved, integrated = q - ring[i, head, 1], st[i, _INTEGRAL] - ring[i, head, 2]
+            moved, integrated = q - ring[i, head, 1], st[i, _S.integral] - ring[i, head, 2]
             err = abs(moved - integrated)
-            if err > st[i, _PV_WORST]:
-                st[i, _PV_WORST] = err
-            if err > st[i, _PV_TOL]:
+            if err > st[i, _S.pv_worst]:
+                st[i, _S.pv_worst] = err
+            if err > st[i, _S.pv_tol]:
                 code, hit = _PV_HIT, i
-                st[i, _FOUND], st[i, _FOUND + 1], st[i, _FOUND + 2] = moved, integrated, t - t0
+                st[i, _S.found], st[i, _S.found + 1], st[i, _S.found + 2] = moved, integrated, t - t0
                 break
     if code == _NONE and cycles > 0:
         for i in range(n):
@@ -737,23 +738,23 @@ def _drive_numbers(fresh, q_raw, stamp, tau_meas, tau, st, ix, ring, window, pv,
                 continue
             # the drive reports the torque it applied at the sample: last cycle's command, or the one
             # before where that command missed its SYNC (min and max as Python's, also for a NaN)
-            sent, prev = tau[i], st[i, _TAU_PREV]
+            sent, prev = tau[i], st[i, _S.tau_prev]
             a, b = abs(m - sent), abs(m - prev)
             err = b if b < a else a
             a, b = abs(sent), abs(prev)
-            tol = st[i, _TQ_TOL] + ratio * (b if b > a else a)
-            if err > st[i, _TQ_WORST]:
-                st[i, _TQ_WORST] = err
+            tol = st[i, _S.tq_tol] + ratio * (b if b > a else a)
+            if err > st[i, _S.tq_worst]:
+                st[i, _S.tq_worst] = err
             if err <= tol:
-                ix[i, _STREAK] = 0
+                ix[i, _IX.streak] = 0
                 continue
-            ix[i, _STREAK] += 1
-            if ix[i, _STREAK] >= cycles:
+            ix[i, _IX.streak] += 1
+            if ix[i, _IX.streak] >= cycles:
                 code, hit = _TQ_HIT, i
-                st[i, _FOUND], st[i, _FOUND + 1], st[i, _FOUND + 2] = m, sent, tol
+                st[i, _S.found], st[i, _S.found + 1], st[i, _S.found + 2] = m, sent, tol
                 break
     for i in range(n):
-        st[i, _TAU_PREV] = tau[i]
+        st[i, _S.tau_prev] = tau[i]
     return code, hit
 
 
